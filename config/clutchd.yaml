@@ -1,0 +1,363 @@
+# clutchd configuration: the shipped virtual vehicle (a C-segment P2 hybrid, 6-speed AT).
+# Every key is optional: an omitted key takes the value shown here. Validate a file with
+#   clutchd check-config FILE
+# Units: SI (rad/s, Nm, s, kg m^2) plus bar, mm, mA, degC, as the key names say.
+#
+# can:      keyword arguments of python-can's can.Bus(); e.g. {interface: socketcan, channel: can0}
+# dbc:      DBC files, merged; "pkg:clutchd.dbc" is the DBC shipped with clutchd
+# mapping:  clutchd's logical inputs/outputs -> MESSAGE.SIGNAL of your DBC, the unit on the bus,
+#           and E2E protection (none | j1850) per frame; a production DBC needs only this section
+# validity: freshness (timeouts in frame periods) and the leaky bucket of received frames
+# loop:     the fixed-step loop (10 ms), CCU_3 divider, receive mode (auto | poll)
+# control:  the functional core: observer (W8-W13), slip detection (W14-W16), TPTM adaptation
+#           (W17-W36), feedforward (W37-W39), output gate, fallback, net torque (N7-N22), driveline
+# state:    learned-values file and save interval
+can:
+  interface: virtual
+  channel: clutchd
+dbc:
+  files:
+  - pkg:clutchd.dbc
+  strict: true
+mapping:
+  inputs:
+    eng_speed:
+      signal: EMS_1.EngSpeed
+      signals: []
+      combine: mean
+      unit: rpm
+      required: true
+    eng_torque_nom:
+      signal: EMS_1.EngTorqueNom
+      signals: []
+      combine: mean
+      unit: Nm
+      required: true
+    mot_speed:
+      signal: MCU_1.MotSpeed
+      signals: []
+      combine: mean
+      unit: rpm
+      required: true
+    mot_torque:
+      signal: MCU_1.MotTorque
+      signals: []
+      combine: mean
+      unit: Nm
+      required: false
+    trans_in_speed:
+      signal: TCU_1.TransInSpeed
+      signals: []
+      combine: mean
+      unit: rpm
+      required: false
+    gear:
+      signal: TCU_1.GearActual
+      signals: []
+      combine: mean
+      unit: ''
+      required: false
+    shift_active:
+      signal: TCU_1.ShiftActive
+      signals: []
+      combine: mean
+      unit: ''
+      required: false
+    wheel_speed:
+      signal: ESC_1.WheelSpeed
+      signals: []
+      combine: mean
+      unit: rpm
+      required: false
+    piston_pos:
+      signal: ECA_1.PistonPos
+      signals: []
+      combine: mean
+      unit: mm
+      required: false
+    piston_press:
+      signal: ECA_1.PistonPress
+      signals: []
+      combine: mean
+      unit: bar
+      required: false
+    oil_temp:
+      signal: ECA_1.OilTemp
+      signals: []
+      combine: mean
+      unit: degC
+      required: false
+    clutch_torque_req:
+      signal: HCU_1.ClutchTorqueReq
+      signals: []
+      combine: mean
+      unit: Nm
+      required: true
+    clutch_mode_req:
+      signal: HCU_1.ClutchModeReq
+      signals: []
+      combine: mean
+      unit: ''
+      required: true
+  outputs:
+    target_pressure:
+      signal: CCU_1.TargetPistonPress
+      unit: bar
+      overflow: clamp
+    target_current:
+      signal: CCU_1.TargetSolCurrent
+      unit: mA
+      overflow: clamp
+    ctrl_mode:
+      signal: CCU_1.CtrlMode
+      unit: ''
+      overflow: clamp
+    est_clutch_torque:
+      signal: CCU_2.EstClutchTorque
+      unit: Nm
+      overflow: clamp
+    est_eng_torque:
+      signal: CCU_2.EstEngTorque
+      unit: Nm
+      overflow: clamp
+    slip_engaged:
+      signal: CCU_2.SlipEngaged
+      unit: ''
+      overflow: clamp
+    adapt_active:
+      signal: CCU_2.AdaptActive
+      unit: ''
+      overflow: clamp
+    engagement_count:
+      signal: CCU_2.EngagementCount
+      unit: ''
+      overflow: wrap
+    slope_gain:
+      signal: CCU_3.SlopeGain
+      unit: ''
+      overflow: clamp
+    parallel_shift:
+      signal: CCU_3.ParallelShift
+      unit: bar
+      overflow: clamp
+    torque_constant:
+      signal: CCU_3.TorqueConstant
+      unit: ''
+      overflow: clamp
+  frames:
+    EMS_1:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+    MCU_1:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+    TCU_1:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+    ESC_1:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+    ECA_1:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+    HCU_1:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+    CCU_1:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+    CCU_2:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+    CCU_3:
+      e2e: j1850
+      counter_signal: ''
+      crc_signal: ''
+      timeout_s: 0.0
+  wheel_radius_m: 0.317
+  allow_unmapped: false
+validity:
+  timeout_periods: 10.0
+  bad_frame_weight: 2
+  good_frame_drain: 1
+  trip_level: 6
+  recover_level: 0
+  bucket_max: 10
+loop:
+  period_s: 0.01
+  ccu3_every: 10
+  rx_mode: auto
+  status_interval_s: 1.0
+  lateness_window: 6000
+control:
+  observer:
+    bandwidth_hz: 2.5
+    bandwidth_kind: natural
+    reinit_after_s: 0.05
+    settle_s: 0.3
+    speed_abs_max_rad_s: 1500.0
+    torque_abs_max_nm: 2000.0
+  slip:
+    c1_bar: 0.3
+    c2_bar: 9.0
+    c3_rad_s: 10.0
+    c4_nm: 5.0
+    hold_off_s: 0.2
+  tptm:
+    method: independent
+    pressure_bar:
+    - 0.0
+    - 1.0
+    - 1.25
+    - 1.5
+    - 2.0
+    - 2.5
+    - 3.0
+    - 4.0
+    - 5.0
+    - 6.0
+    - 8.0
+    - 10.0
+    torque_nm:
+    - 0.0
+    - 0.0
+    - 4.0
+    - 10.0
+    - 26.0
+    - 44.0
+    - 63.0
+    - 102.0
+    - 142.0
+    - 182.0
+    - 262.0
+    - 342.0
+    alpha_min: 0.5
+    alpha_max: 2.0
+    beta_min_bar: -1.0
+    beta_max_bar: 1.0
+    actuator_delay_s: 0.02
+    actuator_lag_s: 0.06
+    independent:
+      band_lo_nm: 8.0
+      band_hi_nm: 40.0
+      min_band_samples: 3
+      lambda_avg_max_n: 2
+      gamma: 0.002
+      mu_nm2: 2500.0
+      phi_min_nm: 15.0
+      eps_max_nm: 20.0
+      coupling_max: 0.8
+    rls:
+      r_nm2: 4.0
+      q_alpha_per_s: 2.0e-05
+      q_beta_bar2_per_s: 8.0e-05
+      p0_alpha: 0.04
+      p0_beta_bar2: 0.09
+      p_alpha_min: 1.0e-06
+      p_alpha_max: 0.1
+      p_beta_min_bar2: 1.0e-06
+      p_beta_max_bar2: 0.25
+      rho_max: 0.98
+      innovation_clip_sigma: 3.0
+  feedforward:
+    cpm_current_ma:
+    - 0.0
+    - 150.0
+    - 250.0
+    - 400.0
+    - 550.0
+    - 700.0
+    - 850.0
+    - 1000.0
+    cpm_pressure_bar:
+    - 0.0
+    - 0.0
+    - 0.6
+    - 2.4
+    - 4.6
+    - 7.0
+    - 9.6
+    - 12.0
+    p_min_bar: 0.0
+    p_max_bar: 10.0
+    rate_up_bar_s: 40.0
+    rate_down_bar_s: 40.0
+    p_lock_bar: 10.0
+    prefill: false
+    prefill_margin_bar: 0.2
+    torque_abs_max_nm: 2000.0
+  gate:
+    p_min_bar: 0.0
+    p_max_bar: 12.0
+    p_rate_bar_s: 100.0
+    c_min_ma: 0.0
+    c_max_ma: 1000.0
+    c_rate_ma_s: 30000.0
+    safe_pressure_bar: 0.0
+    safe_current_ma: 0.0
+  fallback:
+    pressure_bar: 0.0
+    rate_bar_s: 5.0
+  netorque:
+    period: period1
+    L1_mm: 0.5
+    L2_mm: 5.0
+    period1_max_s: 3.0
+    p2_torque_min_nm: 20.0
+    p2_wheel_speed_min_rad_s: 5.0
+    p2_gear_hold_min_s: 2.0
+    p2_gear_hold_max_s: 8.0
+    dT_nom_min_nm: 20.0
+    mu: 0.3
+    nu_nm2: 100.0
+    l_min: 0.5
+    l_max: 2.0
+    ratio_gate: 2.0
+    avg_periods: 20
+    observer_uses: averaged
+    deriv_filter_hz: 5.0
+    filter_settle_s: 0.3
+    speed_abs_max_rad_s: 1500.0
+    speed_step_max_rad_s2: 3000.0
+    torque_abs_max_nm: 1000.0
+  driveline:
+    J_e_kgm2: 0.18
+    J_m_kgm2: 0.07
+    J_c_kgm2: 0.05
+    gear_ratios:
+    - 4.212
+    - 2.637
+    - 1.8
+    - 1.386
+    - 1.0
+    - 0.772
+    final_drive_ratio: 3.195
+    k_o_nm_per_rad: 12000.0
+    b_o_nm_s_per_rad: 60.0
+    wheel_radius_m: 0.317
+    vehicle_mass_kg: 1650.0
+    rolling_resist_coeff: 0.01
+    air_density_kg_m3: 1.2
+    drag_coeff: 0.29
+    frontal_area_m2: 2.2
+state:
+  path: ''
+  save_interval_s: 10.0
+  shutdown_timeout_s: 2.0
+  writable_by_others: refuse

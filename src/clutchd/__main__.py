@@ -1,0 +1,5 @@
+import sys
+
+from clutchd.cli import main
+
+sys.exit(main())

@@ -1,0 +1,236 @@
+"""Received frames -> latest-value table -> one TickInputs sample per tick (no I/O).
+
+After opendbc's ``CANParser``: ``update`` runs once per received frame and only
+decodes the frame and updates that frame's small state (latest values, time,
+E2E counter, leaky bucket, counters); ``snapshot`` runs once per control tick
+and turns the table into the tick's inputs in SI units, NaN where a frame is
+stale or invalid (principle 2: sample at the tick, don't compute on receive).
+
+Per frame, in ``update``:
+  wrong DLC                      drop, count ``wrong_dlc``, bad
+  CRC mismatch (j1850)           drop, count ``crc_error``, bad
+  counter repeats the last one   drop, count ``counter_repeat``, bad
+  counter jumps (lost frames)    keep, count ``counter_jump``
+  a value outside the DBC range  keep the frame, that value NaN, count
+  or non-finite (float signal)   ``out_of_range`` / ``non_finite``, bad
+  otherwise                      good
+Leaky bucket (opendbc ``MessageState``): a bad frame adds ``bad_frame_weight``
+(up to ``bucket_max``), a good one drains ``good_frame_drain``; the frame turns
+invalid when the level reaches ``trip_level`` and valid again once it is down
+to ``recover_level``. A few scattered bad frames therefore do not flip it, a
+run does, and a run of good frames restores it.
+
+In ``snapshot`` a frame is usable when valid and not stale: ``t - t_last <=
+timeout`` with timeout = ``mapping.frames.<F>.timeout_s`` or
+``timeout_periods`` x GenMsgCycleTime. ``measurements_valid``: every required
+measurement input is finite; ``request_valid``: every required request input
+(HCU_1) is finite.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from clutchd.bus.codec import EXTENDED_FLAG
+from clutchd.bus.dbcmap import INPUTS, REQUEST_INPUTS, Plan, RxFrame
+from clutchd.bus.e2e import (
+    E2E_COUNTER_JUMP,
+    E2E_COUNTER_REPEAT,
+    E2E_CRC_ERROR,
+    NO_COUNTER,
+)
+from clutchd.core.schema import param, require
+from clutchd.core.types import TickInputs
+
+NAN = math.nan
+STANDARD_ID_MASK = 0x7FF
+EXTENDED_ID_MASK = 0x1FFFFFFF
+
+
+@dataclass(frozen=True)
+class ValidityParams:
+    """Freshness and leaky-bucket validity of received frames (the ``validity`` section)."""
+
+    timeout_periods: float = param(10.0, 1.0, 1000.0, "periods",
+                                   doc="stale after this many GenMsgCycleTime periods")
+    bad_frame_weight: int = param(2, 1, 1000, "counts", doc="bucket level added per bad frame")
+    good_frame_drain: int = param(1, 1, 1000, "counts", doc="bucket level drained per good frame")
+    trip_level: int = param(6, 1, 100000, "counts", doc="frame invalid at or above this level")
+    recover_level: int = param(0, 0, 100000, "counts", doc="valid again at or below this level")
+    bucket_max: int = param(10, 1, 100000, "counts", doc="the bucket's capacity")
+
+    def __post_init__(self) -> None:
+        require(self.recover_level < self.trip_level <= self.bucket_max,
+                "validity: need recover_level < trip_level <= bucket_max")
+
+
+COUNTER_NAMES = ("received", "wrong_dlc", "crc_error", "counter_repeat", "counter_jump",
+                 "out_of_range", "non_finite", "invalidated")
+
+
+class _FrameState:
+    """Latest values and health of one received frame."""
+
+    __slots__ = ("frame", "length", "decode", "protection", "counter_index", "crc_index", "checked",
+                 "timeout_s", "values", "t_last_s", "last_counter", "bucket", "valid", "usable",
+                 *COUNTER_NAMES)
+
+    def __init__(self, frame: RxFrame, validity: ValidityParams) -> None:
+        self.frame = frame
+        self.length = frame.codec.length
+        self.decode = frame.codec.decode
+        self.protection = frame.protection
+        self.counter_index = frame.counter_index
+        self.crc_index = frame.crc_index
+        self.checked = frame.checked
+        self.timeout_s = frame.timeout_s or validity.timeout_periods * frame.cycle_time_s
+        self.values = [NAN] * len(frame.codec.names)
+        self.t_last_s = -math.inf
+        self.last_counter = NO_COUNTER
+        self.bucket = 0
+        self.valid = True
+        self.usable = False
+        for name in COUNTER_NAMES:
+            setattr(self, name, 0)
+
+
+def _fresh(state: _FrameState, t_s: float) -> bool:
+    """Not stale: the last accepted frame is at most ``timeout_s`` old (False if never seen)."""
+    return t_s - state.t_last_s <= state.timeout_s
+
+
+class InputParser:
+    """Decode received frames into a latest-value table; sample it into TickInputs."""
+
+    def __init__(self, plan: Plan, validity: ValidityParams = ValidityParams()) -> None:
+        self._validity = validity
+        self._frames = tuple(_FrameState(f, validity) for f in plan.rx_frames)
+        self._by_key = {f.frame.key: f for f in self._frames}
+        self._routes = tuple(
+            (r.attr, tuple((self._frames[i], j) for i, j in r.sources), r.factor, r.offset)
+            for r in plan.inputs)
+        self._unmapped_attrs = tuple(INPUTS[name][0] for name in plan.unmapped_inputs)
+        required = [r for r in plan.inputs if r.required]
+        self._measurement_attrs = tuple(r.attr for r in required if not r.request)
+        self._request_attrs = tuple(r.attr for r in required if r.request)
+        unmapped = set(plan.unmapped_required)
+        self._measurements_possible = not (unmapped - set(REQUEST_INPUTS))
+        self._request_possible = not (unmapped & set(REQUEST_INPUTS))
+        self.unknown_id = 0
+        self.malformed = 0
+
+    # ------------------------------------------------------------ per frame
+
+    def update(self, t_s: float, arbitration_id: int, data: bytes) -> None:
+        """Take one received frame (``arbitration_id`` | EXTENDED_FLAG for 29-bit). Never raises."""
+        try:
+            state = self._by_key.get(arbitration_id)
+            if state is None:
+                self.unknown_id += 1
+                return
+            state.received += 1
+            if len(data) != state.length:
+                state.wrong_dlc += 1
+                self._bad(state)
+                return
+            values = state.decode(data)
+            protection = state.protection
+            if protection is not None:
+                counter = values[state.counter_index]
+                result = protection.check(data, counter, values[state.crc_index], state.last_counter)
+                if result == E2E_CRC_ERROR:
+                    state.crc_error += 1
+                    self._bad(state)
+                    return
+                if result == E2E_COUNTER_REPEAT:
+                    state.counter_repeat += 1
+                    self._bad(state)
+                    return
+                if result == E2E_COUNTER_JUMP:
+                    state.counter_jump += 1
+                state.last_counter = counter
+            bad = False
+            for i, lo, hi in state.checked:
+                value = values[i]
+                if not lo <= value <= hi:
+                    if math.isfinite(value):
+                        state.out_of_range += 1
+                    else:
+                        state.non_finite += 1
+                    values[i] = NAN
+                    bad = True
+            state.values = values
+            state.t_last_s = t_s
+            if bad:
+                self._bad(state)
+            elif state.bucket:
+                self._good(state)
+        except Exception:  # noqa: BLE001 - a malformed argument must not stop the receive path
+            self.malformed += 1
+
+    def _bad(self, state: _FrameState) -> None:
+        v = self._validity
+        state.bucket = min(state.bucket + v.bad_frame_weight, v.bucket_max)
+        if state.valid and state.bucket >= v.trip_level:
+            state.valid = False
+            state.invalidated += 1
+
+    def _good(self, state: _FrameState) -> None:
+        v = self._validity
+        state.bucket = max(state.bucket - v.good_frame_drain, 0)
+        if not state.valid and state.bucket <= v.recover_level:
+            state.valid = True
+
+    # ------------------------------------------------------------ per tick
+
+    def snapshot(self, t_s: float, inp: TickInputs) -> None:
+        """Fill ``inp`` (in place) with the inputs at ``t_s``: SI values or NaN, validity flags."""
+        for state in self._frames:
+            state.usable = state.valid and _fresh(state, t_s)
+        for attr, sources, factor, offset in self._routes:
+            if len(sources) == 1:
+                state, i = sources[0]
+                bus_value = state.values[i] if state.usable else NAN
+            else:
+                # combine "mean"; NaN if any source is missing
+                total = 0.0
+                for state, i in sources:
+                    total += state.values[i] if state.usable else NAN
+                bus_value = total / len(sources)
+            # internal = factor * bus + offset (dbcmap: unit on the bus -> internal unit)
+            setattr(inp, attr, factor * bus_value + offset)
+        for attr in self._unmapped_attrs:
+            setattr(inp, attr, NAN)
+        inp.t_s = t_s
+        isfinite = math.isfinite
+        inp.measurements_valid = self._measurements_possible and all(
+            isfinite(getattr(inp, a)) for a in self._measurement_attrs)
+        inp.request_valid = self._request_possible and all(
+            isfinite(getattr(inp, a)) for a in self._request_attrs)
+
+    # ------------------------------------------------------------ reporting
+
+    def counters(self) -> dict[str, int]:
+        """``{"<FRAME>.<counter>": n, ..., "unknown_id": n, "malformed": n}``."""
+        out = {f"{s.frame.name}.{name}": getattr(s, name) for s in self._frames for name in COUNTER_NAMES}
+        out["unknown_id"] = self.unknown_id
+        out["malformed"] = self.malformed
+        return out
+
+    def frame_status(self, t_s: float) -> dict[str, str]:
+        """Per frame: "ok", "stale" (older than its timeout, or never seen) or "invalid" (bucket)."""
+        return {s.frame.name: "invalid" if not s.valid else "ok" if _fresh(s, t_s) else "stale"
+                for s in self._frames}
+
+    def filters(self) -> list[dict[str, int | bool]]:
+        """python-can filters accepting exactly the mapped frames."""
+        out: list[dict[str, int | bool]] = []
+        for state in self._frames:
+            key = state.frame.key
+            if key & EXTENDED_FLAG:
+                out.append({"can_id": key & EXTENDED_ID_MASK, "can_mask": EXTENDED_ID_MASK,
+                            "extended": True})
+            else:
+                out.append({"can_id": key, "can_mask": STANDARD_ID_MASK, "extended": False})
+        return out

@@ -1,0 +1,154 @@
+"""Clocks for the fixed-step loop: one protocol, a precise monotonic clock and a simulated one.
+
+``MonotonicClock`` wakes the event loop through a Linux timerfd armed at an
+absolute CLOCK_MONOTONIC time and watched with ``loop.add_reader``: plain
+``asyncio.sleep`` wakes 1-2 ms late at 100 Hz on these machines, the timerfd
+within about 0.25 ms (``benchmarks/bench_loop.py`` measures both in one run).
+Where timerfd is unavailable it falls back to ``loop.call_at``.
+
+``SimClock`` is a discrete-event clock for the virtual vehicle, the demo and
+the HIL tests: every participant task awaits ``sleep_until``; time advances to
+the earliest wake-up only when *all* registered participants are waiting, so a
+run is deterministic and as fast as the CPU allows.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import ctypes.util
+import heapq
+import os
+import time
+from typing import Protocol
+
+CLOCK_MONOTONIC = 1
+TFD_TIMER_ABSTIME = 1
+TFD_NONBLOCK = os.O_NONBLOCK
+TFD_CLOEXEC = os.O_CLOEXEC
+
+
+class Clock(Protocol):
+    def now(self) -> float: ...
+
+    async def sleep_until(self, t_s: float) -> None: ...
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+def _load_timerfd():
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.timerfd_create.argtypes = [ctypes.c_int, ctypes.c_int]
+        libc.timerfd_settime.argtypes = [ctypes.c_int, ctypes.c_int,
+                                         ctypes.POINTER(_Itimerspec), ctypes.c_void_p]
+        return libc
+    except (OSError, AttributeError):
+        return None
+
+
+class MonotonicClock:
+    """Wall time on CLOCK_MONOTONIC (same base as ``time.monotonic``), woken by a timerfd."""
+
+    def __init__(self, use_timerfd: bool = True):
+        self._libc = _load_timerfd() if use_timerfd else None
+        self._fd = -1
+        if self._libc is not None:
+            fd = self._libc.timerfd_create(CLOCK_MONOTONIC, TFD_NONBLOCK | TFD_CLOEXEC)
+            self._fd = fd if fd >= 0 else -1
+        self._spec = _Itimerspec()
+        self._waiter: asyncio.Future | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    @property
+    def precise(self) -> bool:
+        return self._fd >= 0
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def _on_expiry(self) -> None:
+        try:
+            os.read(self._fd, 8)
+        except BlockingIOError:
+            return
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+    async def sleep_until(self, t_s: float) -> None:
+        loop = asyncio.get_running_loop()
+        if self._fd < 0:
+            delay = t_s - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            return
+        if self._loop is not loop:
+            if self._loop is not None:
+                self._loop.remove_reader(self._fd)
+            loop.add_reader(self._fd, self._on_expiry)
+            self._loop = loop
+        if t_s <= time.monotonic():
+            return
+        sec = int(t_s)
+        self._spec.it_value.tv_sec = sec
+        self._spec.it_value.tv_nsec = int((t_s - sec) * 1e9)
+        self._waiter = loop.create_future()
+        if self._libc.timerfd_settime(self._fd, TFD_TIMER_ABSTIME, ctypes.byref(self._spec), None) != 0:
+            self._waiter = None
+            await asyncio.sleep(max(0.0, t_s - time.monotonic()))
+            return
+        try:
+            await self._waiter
+        finally:
+            self._waiter = None
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            if self._loop is not None and not self._loop.is_closed():
+                self._loop.remove_reader(self._fd)
+            os.close(self._fd)
+            self._fd = -1
+
+
+class SimClock:
+    """Deterministic simulated time shared by registered asyncio participants."""
+
+    def __init__(self, t0_s: float = 0.0):
+        self._now = t0_s
+        self._participants = 0
+        self._waiters: list[tuple[float, int, asyncio.Future]] = []
+        self._seq = 0
+
+    def now(self) -> float:
+        return self._now
+
+    def register(self) -> None:
+        """A task that will drive its timing through this clock."""
+        self._participants += 1
+
+    def unregister(self) -> None:
+        """The task is done; the others may now run without it."""
+        self._participants -= 1
+        self._advance()
+
+    def _advance(self) -> None:
+        if self._waiters and len(self._waiters) >= self._participants:
+            t_s, _, fut = heapq.heappop(self._waiters)
+            self._now = max(self._now, t_s)
+            fut.set_result(None)
+
+    async def sleep_until(self, t_s: float) -> None:
+        fut = asyncio.get_running_loop().create_future()
+        self._seq += 1
+        heapq.heappush(self._waiters, (t_s, self._seq, fut))
+        self._advance()
+        await fut
+
+    def close(self) -> None:
+        pass

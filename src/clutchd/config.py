@@ -1,0 +1,165 @@
+"""clutchd's configuration: one YAML file validated into typed, frozen dataclasses.
+
+Sections (each a dataclass owned by the module that uses it):
+
+    can       keyword arguments of ``can.Bus(**can)``: any python-can interface
+    dbc       the DBC files (merged) and whether cantools' strict checks apply
+    mapping   logical inputs/outputs -> ``MESSAGE.SIGNAL`` names, units, E2E per frame
+    validity  freshness and leaky-bucket validity of received frames
+    loop      the fixed-step loop: period, CCU_3 divider, receive mode, reporting
+    control   every parameter of the functional core (observer, slip, TPTM, feedforward,
+              gate, fallback, net torque, driveline)
+    state     where and how often the learned values are saved
+
+``load(path)`` raises ``ConfigError`` with ``file:line: key.path: message``; the
+DBC and the mapping are checked together by ``compile(cfg)`` at start-up, so a
+mapped name missing from the DBC also stops start-up with the key that names it.
+The defaults describe the shipped virtual vehicle; ``config/clutchd.yaml`` spells
+them out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import can
+import yaml
+
+from clutchd.bus.codec import load_database
+from clutchd.bus.dbcmap import MappingConfig, MappingError, compile_plan
+from clutchd.bus.parser import ValidityParams
+from clutchd.configload import ConfigError, compose_file, load_dataclass, to_plain
+from clutchd.core.controller import ControllerParams
+from clutchd.core.schema import param
+
+PKG_PREFIX = "pkg:"  # a DBC path "pkg:NAME" is a DBC shipped inside the clutchd package
+
+
+def _default_can() -> dict[str, Any]:
+    return {"interface": "virtual", "channel": "clutchd"}
+
+
+@dataclass(frozen=True)
+class DbcConfig:
+    files: tuple[str, ...] = ("pkg:clutchd.dbc",)
+    strict: bool = True
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    period_s: float = param(0.01, 0.001, 0.1, "s", "control tick")
+    ccu3_every: int = param(10, 1, 1000, "ticks", "CCU_3 is sent every this many ticks")
+    rx_mode: Literal["auto", "poll"] = "auto"
+    status_interval_s: float = param(1.0, 0.05, 3600.0, "s", "STATUS= line period")
+    lateness_window: int = param(6000, 10, 10_000_000, "ticks", "ticks kept for lateness p99")
+
+
+@dataclass(frozen=True)
+class StateConfig:
+    path: str = ""          # empty: learned values are not persisted (overridden by --state)
+    save_interval_s: float = param(10.0, 0.1, 86400.0, "s", "periodic save of the learned values")
+    shutdown_timeout_s: float = param(2.0, 0.1, 60.0, "s", "wait for a running save at shutdown")
+    writable_by_others: Literal["refuse", "warn"] = "refuse"
+
+
+@dataclass(frozen=True)
+class Config:
+    can: dict[str, Any] = field(default_factory=_default_can)
+    dbc: DbcConfig = field(default_factory=DbcConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    validity: ValidityParams = field(default_factory=ValidityParams)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    control: ControllerParams = field(default_factory=ControllerParams)
+    state: StateConfig = field(default_factory=StateConfig)
+    source: str = field(default="<defaults>", compare=False)
+
+
+def default_config_path() -> Path:
+    return Path(str(resources.files("clutchd") / "data" / "clutchd.yaml"))
+
+
+def _check_can(cfg: Config) -> None:
+    interface = cfg.can.get("interface")
+    line = _line_of(cfg, ("can", "interface")) or _line_of(cfg, ("can",))
+    if not isinstance(interface, str):
+        raise ConfigError(cfg.source, line, "can.interface", "required: a python-can interface name")
+    if interface not in can.interfaces.VALID_INTERFACES:
+        raise ConfigError(cfg.source, line, "can.interface",
+                          f"{interface!r} is not a python-can interface "
+                          f"(known: {', '.join(sorted(can.interfaces.VALID_INTERFACES))})")
+
+
+def load(path: str | Path | None = None) -> Config:
+    """Load and validate a config file (None: the embedded default)."""
+    path = Path(path) if path is not None else default_config_path()
+    cfg = replace(load_dataclass(Config, path), source=str(path))
+    _check_can(cfg)
+    return cfg
+
+
+def with_can(cfg: Config, can_kwargs: dict[str, Any]) -> Config:
+    """``cfg`` with its ``can:`` section replaced (``--bus`` on the command line)."""
+    out = replace(cfg, can=dict(can_kwargs))
+    _check_can(out)
+    return out
+
+
+def resolve_dbc_paths(cfg: Config) -> list[str]:
+    base = Path(cfg.source).parent if cfg.source != "<defaults>" else Path.cwd()
+    out = []
+    for i, name in enumerate(cfg.dbc.files):
+        if name.startswith(PKG_PREFIX):
+            p = Path(str(resources.files("clutchd") / "data" / name[len(PKG_PREFIX):]))
+        else:
+            p = Path(name) if Path(name).is_absolute() else base / name
+        if not p.is_file():
+            raise ConfigError(cfg.source, _line_of(cfg, ("dbc", "files")), f"dbc.files[{i}]",
+                              f"DBC file not found: {p}")
+        out.append(str(p))
+    return out
+
+
+def _line_of(cfg: Config, keys: tuple[str, ...]) -> int | None:
+    """The line of a key path in the source file (for errors found after loading)."""
+    try:
+        node = compose_file(cfg.source)
+    except ConfigError:
+        return None
+    line = None
+    for key in keys:
+        if not isinstance(node, yaml.MappingNode):
+            return line
+        for knode, vnode in node.value:
+            if getattr(knode, "value", None) == key:
+                line, node = vnode.start_mark.line + 1, vnode
+                break
+        else:
+            return line
+    return line
+
+
+def compile(cfg: Config):
+    """DBC + mapping -> the frozen plan; errors become ConfigErrors naming the key and line."""
+    files = resolve_dbc_paths(cfg)
+    try:
+        db, problems = load_database(files, cfg.dbc.strict)
+    except Exception as exc:  # cantools raises many types for a broken DBC
+        raise ConfigError(cfg.source, _line_of(cfg, ("dbc", "files")), "dbc.files",
+                          f"cannot load DBC: {exc}") from None
+    try:
+        plan = compile_plan(db, cfg.mapping)
+    except MappingError as exc:
+        # The message starts with the config key it is about ("mapping.inputs.x.signal: ...").
+        key = str(exc).split(":", 1)[0]
+        raise ConfigError(cfg.source, _line_of(cfg, tuple(key.split("."))), "", str(exc)) from None
+    return plan, problems
+
+
+def effective(cfg: Config) -> dict[str, Any]:
+    """The effective configuration as plain data (``clutchd check-config`` prints it)."""
+    d = to_plain(cfg)
+    d.pop("source", None)
+    return d

@@ -1,0 +1,1 @@
+"""Functional core: deterministic, I/O-free estimators, adapters and feedforward."""

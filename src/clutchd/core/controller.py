@@ -1,0 +1,173 @@
+"""One control tick of clutchd, in a fixed order, over the core's pieces.
+
+    1. sample      read each input of ``TickInputs`` once
+    2. validity    measurements valid? request valid and usable?
+    3. net torque  torque constant l (N7-N22, netorque.py): T_e = l * T_e_nom
+    4. observer    T_ec_hat from T_e and w_e (W8-W13, observer.py)
+    5. detection   slip-engagement conditions and events (W14-W16, slip.py)
+    6. adaptation  actuator/observer-aligned TPTM adapters (W17-W36, tptm.py)
+    7. feedforward p_t and c_t from the torque request (W37-W39 corrected, feedforward.py)
+    8. outputs     fill the one ``TickOutputs``
+
+Invalid measurements freeze estimation and adaptation (observer, detector and
+adapters hold; the actuator model keeps following p_t), the feedforward goes on.
+An invalid request (or an unusable one: unknown mode, missing or implausible
+torque in slip mode) ramps p_t to the fallback pressure (CTRL_FALLBACK).
+
+Detection and adaptation use the p_t commanded on the previous tick: that is
+the command acting on the clutch during the interval that ends at this sample.
+
+``step`` is deterministic, does no I/O, never raises and never outputs a
+non-finite value; the output gate (gate.py) is applied by the shell.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from clutchd.core.feedforward import Feedforward, FallbackParams, FeedforwardParams
+from clutchd.core.gate import GateParams
+from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
+from clutchd.core.netorque import DrivelineParams, NetTorqueEstimator, NetTorqueParams
+from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
+from clutchd.core.schema import require
+from clutchd.core.slip import SlipDetector, SlipParams
+from clutchd.core.tptm import MonotoneMap, TptmAdaptation, TptmParams
+from clutchd.core.types import MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs, TickOutputs
+
+ENGAGEMENT_COUNT_WRAP = 65536     # CCU_2.EngagementCount is 16 bits and wraps
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Every parameter of the control core, one section per piece."""
+
+    observer: ObserverParams = ObserverParams()
+    slip: SlipParams = SlipParams()
+    tptm: TptmParams = TptmParams()
+    feedforward: FeedforwardParams = FeedforwardParams()
+    gate: GateParams = GateParams()
+    fallback: FallbackParams = FallbackParams()
+    netorque: NetTorqueParams = NetTorqueParams()
+    driveline: DrivelineParams = DrivelineParams()
+
+    def __post_init__(self) -> None:
+        f = self.feedforward
+        require(f.p_min_bar <= self.fallback.pressure_bar <= f.p_max_bar,
+                "fallback.pressure_bar must lie in [feedforward.p_min_bar, feedforward.p_max_bar]")
+        require(self.gate.p_min_bar <= f.p_min_bar and f.p_max_bar <= self.gate.p_max_bar,
+                "feedforward pressure limits must lie within the gate's")
+
+
+class Controller:
+    """The functional core: ``step(inp) -> out`` once per tick of ``dt_s``."""
+
+    __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "adaptation", "feedforward", "out",
+                 "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque")
+
+    def __init__(self, params: ControllerParams, dt_s: float, learned: LearnedState | None = None) -> None:
+        require(dt_s > 0.0, f"dt_s must be > 0, got {dt_s}")
+        state = learned if learned is not None else LearnedState.nominal(params)
+        problem = state.problem(params)
+        require(problem is None and state.config_key == config_key(params),
+                f"learned state does not fit this configuration: {problem or 'config_key mismatch'}")
+        self.params = params
+        self.dt_s = dt_s
+        self._config_key = config_key(params)
+        self.netorque = NetTorqueEstimator(params.netorque, params.driveline, dt_s,
+                                           state.l_hat, state.l_avg, state.n_periods)
+        self.observer = ClutchTorqueObserver(params.observer, params.driveline.J_e_kgm2, dt_s)
+        self.detector = SlipDetector(params.slip, dt_s, state.engagements)
+        fn = MonotoneMap(params.tptm.pressure_bar, params.tptm.torque_nm, "tptm")
+        self.adaptation = TptmAdaptation(params.tptm, fn, self.observer.coeffs, dt_s, state.alpha, state.beta_bar,
+                                         state.lambda_bar, state.delta_bar, state.n_delta, state.m_lambda,
+                                         state.rls_x, state.rls_p)
+        self.feedforward = Feedforward(params.feedforward, params.fallback, fn, dt_s)
+        self._l_min, self._l_max = params.netorque.l_min, params.netorque.l_max
+        self._torque_req_max = params.feedforward.torque_abs_max_nm
+        self._l_used = self.netorque.torque_constant
+        self._est_eng_torque = 0.0
+        self.out = TickOutputs()
+        self._write_outputs(frozen=True)
+
+    def step(self, inp: TickInputs) -> TickOutputs:
+        # 1. sample: every input read once
+        w_e = inp.eng_speed_rad_s
+        w_m = inp.mot_speed_rad_s
+        t_e_nom = inp.eng_torque_nom_nm
+        mode_req = inp.clutch_mode_req
+        torque_req = inp.clutch_torque_req_nm
+        # p_t acting on the clutch since the last sample (commanded last tick)
+        p_applied = self.feedforward.p_bar
+
+        # 2. validity
+        measurements_ok = inp.measurements_valid is True
+        request_ok = inp.request_valid is True and (
+            mode_req == MODE_REQ_OPEN or mode_req == MODE_REQ_LOCK
+            or (mode_req == MODE_REQ_SLIP and abs(torque_req) <= self._torque_req_max))
+
+        # 3. net torque: T_e = l * T_e_nom (N7-N22); a non-finite l (never expected) keeps the last one
+        l_used = self.netorque.step(inp)
+        if self._l_min <= l_used <= self._l_max:
+            self._l_used = l_used
+        else:
+            l_used = self._l_used
+        t_e = l_used * t_e_nom
+        if math.isfinite(t_e):
+            self._est_eng_torque = t_e
+
+        # 4. observer (W8-W9, exact ZOH); holds on invalid data
+        observer = self.observer
+        t_ec_hat = observer.step(t_e, w_e, measurements_ok)
+
+        adaptation = self.adaptation
+        if measurements_ok:
+            # 5. slip-engagement detection (W14-W16), torque signed by the slip direction
+            detector = self.detector
+            data_ok = detector.step(p_applied, w_e - w_m, t_ec_hat, observer.settled)
+            # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
+            if detector.ended:
+                adaptation.end_engagement()
+            adaptation.step(p_applied, detector.torque_nm, data_ok)
+        else:
+            # frozen: no detection, no adaptation; the actuator model still follows p_t
+            adaptation.step(p_applied, 0.0, False)
+
+        # 7. feedforward (W37-W39 corrected), rate-limited; fallback on an invalid request
+        self.feedforward.step(request_ok, mode_req, torque_req, adaptation.alpha, adaptation.beta,
+                              adaptation.touch_point_bar())
+
+        # 8. outputs
+        self._write_outputs(frozen=not measurements_ok)
+        return self.out
+
+    def _write_outputs(self, frozen: bool) -> None:
+        out = self.out
+        ff = self.feedforward
+        detector = self.detector
+        adaptation = self.adaptation
+        out.target_pressure_bar = ff.p_bar
+        out.target_current_ma = ff.current_ma
+        out.ctrl_mode = ff.ctrl_mode
+        out.est_clutch_torque_nm = self.observer.t_ec_hat_nm
+        out.est_eng_torque_nm = self._est_eng_torque
+        out.slip_engaged = detector.engaged
+        out.adapt_active = adaptation.active and not frozen
+        out.engagement_count = detector.count % ENGAGEMENT_COUNT_WRAP
+        out.slope_gain = adaptation.alpha
+        out.parallel_shift_bar = adaptation.beta
+        out.torque_constant = self._l_used
+        out.estimation_frozen = frozen
+        out.period_count = self.netorque.n_periods
+
+    def learned_state(self) -> LearnedState:
+        """Snapshot of the learned values for persistence (method.md 6)."""
+        ind = self.adaptation.independent
+        rls = self.adaptation.rls
+        net = self.netorque
+        return LearnedState(version=LEARNED_STATE_VERSION, config_key=self._config_key, alpha=ind.alpha,
+                            beta_bar=ind.beta, lambda_bar=ind.lambda_bar, delta_bar=ind.delta_bar,
+                            n_delta=ind.n_delta, m_lambda=ind.m_lambda, rls_x=(rls.alpha, rls.beta),
+                            rls_p=((rls.p11, rls.p12), (rls.p12, rls.p22)), l_hat=net.l_hat, l_avg=net.l_avg,
+                            n_periods=net.n_periods, engagements=self.detector.count)

@@ -1,0 +1,453 @@
+"""Target-pressure-to-torque model (TPTM) and its two adapters (W17-W36, method.md 3).
+
+Symbols and units:
+
+    p_t       target piston pressure (the command)                    bar
+    p_a       actuator-model pressure: p_t through dead time + lag    bar
+    T_ec_hat  transmitted clutch torque estimate (observer, signed by slip)  Nm
+    f_n       nominal TPTM, a monotone table, zero at and below lambda_n  Nm(bar)
+    lambda_n  x-intercept of f_n (last table pressure with zero torque)   bar
+    alpha     slope gain, beta parallel shift of the x-axis: T = alpha f_n(p_t - beta)   -, bar
+    F[.]      the observer's own filter w0^2/(s+w0)^2 (observer.ObserverFilter)
+
+Time alignment (method.md 3), what clutchd does: the *model prediction* is
+passed through the same dynamics the measurement went through. T_ec_hat lags
+p_t by the actuator (dead time + first-order lag, configured in
+``TptmParams``) and by the observer filter, so every regressor is built as
+
+    phi = F[ f_n(A[p_t] - beta) ]      A = dead time + lag on the pressure, F = observer filter
+
+i.e. the torque the observer would output if the model were true, and compared
+with T_ec_hat. The nonlinearity f_n sits between A and F, as in the plant
+(actuator acts on pressure, the observer filters torque), so no ramp bias.
+
+Two adapters run side by side on the same data; ``TptmParams.method`` selects
+which one the feedforward uses (the other is telemetry / a comparison).
+
+Independent (3b, W25-W36), with departures (each for a reason below):
+  * Band samples (W25) are selected on the *model* torque alpha_hat phi, not on
+    the noisy T_ec_hat: a threshold on a noisy value keeps samples by their
+    noise (a bias at both band edges).
+  * W26 averages p_t over the band and W28 subtracts lambda_n. That mean
+    depends on where in the band the samples fell (the ramp profile) and on
+    alpha; method.md demands lambda_n at the same torque band. clutchd takes
+    it per sample along the linearized, aligned model
+        T_ec_hat = alpha (phi - phi' d_beta),   phi' = F[f_n'(A[p_t] - beta_hat)]
+    i.e. W26 keeps the running means u = <phi/phi'> and v = <T_ec_hat/phi'>
+    (model and measured torque in pressure units, "pressure at the same
+    torque"), and the engagement's intercept is
+        delta = lambda_n + beta_hat + d_beta,   d_beta = (u - v/alpha_hat) / (1 - c)
+    At the true (alpha, beta), d_beta = 0 for every sample, whatever pressures
+    the engagement used. Linear in T_ec_hat, so noise does not bias it.
+  * The 1/(1 - c): alpha_hat was fitted under the old beta_hat, so it moves
+    with beta: d(ln alpha_hat)/d(beta) = rho, the alpha law's weighted mean of
+    phi'/phi. Solving both to first order removes the loop gain
+    c = kappa rho v/alpha_hat between the two laws (kappa: share of its error
+    the alpha law removed during the engagement). Without it W28 iterates that
+    loop once per engagement and, under W27's averaging, converges slowly.
+    c -> 1 means no torque above the band (alpha and beta not separable):
+    c is capped at ``coupling_max``. alpha_hat then takes the consistent step
+    for the beta change that W27 applies.
+  * W27 with m capped at ``lambda_avg_max_n``: a cumulative mean stops
+    tracking a drifting clutch; capped, it becomes an exponential average.
+  * W32 prints d(alpha)/dt = -gamma eps without the regressor; clutchd uses the
+    normalized gradient gamma eps phi / (1 + phi^2/mu) (method.md) on samples
+    with phi > ``phi_min_nm`` (W29), eps clipped at ``eps_max_nm``
+    (outliers), alpha projected onto its bounds.
+
+RLS (3a, W17-W24), departures: the innovation (T_ec_hat - g) that W24 as
+printed omits; process noise Q (random walk per data sample, since the clutch
+changes with use); P bounded above and below with a correlation limit; the
+innovation clipped at a number of sigmas (outliers); x projected on its bounds.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_left, bisect_right
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from clutchd.core.discretize import zoh
+from clutchd.core.observer import ObserverCoefficients, ObserverFilter
+from clutchd.core.schema import param, require, require_increasing, table
+
+
+def validate_monotone_table(name: str, x: tuple[float, ...], y: tuple[float, ...]) -> None:
+    """Reject a map table that is not monotone (ValueError naming the table).
+
+    x strictly increasing; y finite, non-decreasing, flat only in a leading
+    segment at its first value (a dead zone), rising on the last segment (so
+    the map and its inverse extrapolate beyond the table).
+    """
+    require_increasing(f"{name} x", x)
+    require(len(y) == len(x), f"{name}: {len(x)} x values but {len(y)} y values")
+    require(all(math.isfinite(v) for v in y), f"{name} y: values must be finite")
+    for i in range(1, len(y)):
+        require(y[i] >= y[i - 1], f"{name} y: decreases at index {i} ({y[i - 1]} -> {y[i]}): not monotone")
+        require(y[i] > y[i - 1] or y[i - 1] == y[0],
+                f"{name} y: flat at index {i} after rising; only a leading dead zone may be flat")
+    require(y[-1] > y[-2], f"{name} y: the last segment must rise")
+
+
+class MonotoneMap:
+    """Piecewise-linear monotone map y = f(x) with derivative and exact inverse.
+
+    Below the table: the first value (flat). Above: the last segment extended.
+    ``inverse(y)`` is exact to the forward map: f(inverse(y)) == y for every
+    y >= y0; at or below y0 it returns ``x_floor``, the end of the leading dead
+    zone (for the TPTM: the x-intercept lambda_n).
+    """
+
+    __slots__ = ("x", "y", "slope", "x_floor", "y_floor", "_last")
+
+    def __init__(self, x: tuple[float, ...], y: tuple[float, ...], name: str = "map") -> None:
+        validate_monotone_table(name, x, y)
+        self.x = tuple(float(v) for v in x)
+        self.y = tuple(float(v) for v in y)
+        self.slope = tuple((self.y[i + 1] - self.y[i]) / (self.x[i + 1] - self.x[i])
+                           for i in range(len(x) - 1))
+        floor = 0
+        while self.y[floor + 1] == self.y[0]:
+            floor += 1
+        self.x_floor = self.x[floor]
+        self.y_floor = self.y[0]
+        self._last = len(x) - 2   # index of the last segment
+
+    def value(self, x: float) -> float:
+        i = bisect_right(self.x, x) - 1
+        if i < 0:
+            return self.y_floor
+        if i > self._last:
+            i = self._last
+        return self.y[i] + self.slope[i] * (x - self.x[i])
+
+    def derivative(self, x: float) -> float:
+        """Right derivative df/dx (the slope of the segment x lies in)."""
+        i = bisect_right(self.x, x) - 1
+        if i < 0:
+            return 0.0
+        return self.slope[i if i <= self._last else self._last]
+
+    def inverse(self, y: float) -> float:
+        if not y > self.y_floor:
+            return self.x_floor
+        j = bisect_left(self.y, y)          # y[j-1] < y <= y[j], so segment j-1 rises
+        i = j - 1 if j <= self._last + 1 else self._last
+        return self.x[i] + (y - self.y[i]) / self.slope[i]
+
+
+@dataclass(frozen=True)
+class IndependentParams:
+    """Independent estimation (W25-W36)."""
+
+    band_lo_nm: float = param(8.0, 0.0, 1000.0, "Nm", "c5 of W25: band samples need c5 < alpha_hat phi")
+    band_hi_nm: float = param(40.0, 0.0, 1000.0, "Nm", "c6 of W25: band samples need alpha_hat phi < c6")
+    min_band_samples: int = param(3, 1, 100000, "ticks", "an engagement with fewer band samples does not update lambda (W27)")
+    lambda_avg_max_n: int = param(2, 0, 100000, "engagements", "cap of m in W27: 1/(m+1) is the weight of the newest engagement")
+    gamma: float = param(0.002, 0.0, 100.0, "1/(Nm^2 s)", "W32 gradient gain (with regressor, normalized)")
+    mu_nm2: float = param(2500.0, 1e-6, 1e9, "Nm^2", "normalization of W32: gamma eps phi / (1 + phi^2/mu)")
+    phi_min_nm: float = param(15.0, 0.0, 1000.0, "Nm", "W29: alpha adapts only where the regressor phi exceeds this")
+    eps_max_nm: float = param(20.0, 0.1, 1000.0, "Nm", "W31's eps is clipped to +-this (outliers)")
+    coupling_max: float = param(0.8, 0.0, 0.95, "-", "cap of the alpha-beta loop gain c removed at the end of an engagement")
+
+    def __post_init__(self) -> None:
+        require(self.band_lo_nm < self.band_hi_nm,
+                f"band_lo_nm (c5 = {self.band_lo_nm}) must be < band_hi_nm (c6 = {self.band_hi_nm})")
+
+
+@dataclass(frozen=True)
+class RlsParams:
+    """Extended RLS (W17-W24) with process noise and covariance bounds."""
+
+    r_nm2: float = param(4.0, 1e-6, 1e6, "Nm^2", "R of W22-W23: variance of T_ec_hat about the model")
+    q_alpha_per_s: float = param(2e-5, 0.0, 1.0, "1/s", "Q: random-walk variance of alpha per second of data")
+    q_beta_bar2_per_s: float = param(8e-5, 0.0, 1.0, "bar^2/s", "Q: random-walk variance of beta per second of data")
+    p0_alpha: float = param(0.04, 1e-9, 10.0, "-", "initial variance of alpha")
+    p0_beta_bar2: float = param(0.09, 1e-9, 10.0, "bar^2", "initial variance of beta")
+    p_alpha_min: float = param(1e-6, 0.0, 10.0, "-", "lower bound of P[alpha, alpha]")
+    p_alpha_max: float = param(0.1, 1e-9, 10.0, "-", "upper bound of P[alpha, alpha]")
+    p_beta_min_bar2: float = param(1e-6, 0.0, 10.0, "bar^2", "lower bound of P[beta, beta]")
+    p_beta_max_bar2: float = param(0.25, 1e-9, 10.0, "bar^2", "upper bound of P[beta, beta]")
+    rho_max: float = param(0.98, 0.0, 0.999, "-", "bound of |P12|/sqrt(P11 P22): keeps P positive definite")
+    innovation_clip_sigma: float = param(3.0, 0.5, 100.0, "sigma", "innovations beyond this many sqrt(S) are clipped")
+
+    def __post_init__(self) -> None:
+        require(self.p_alpha_min < self.p_alpha_max, "rls: p_alpha_min must be < p_alpha_max")
+        require(self.p_beta_min_bar2 < self.p_beta_max_bar2, "rls: p_beta_min_bar2 must be < p_beta_max_bar2")
+        require(self.p_alpha_min <= self.p0_alpha <= self.p_alpha_max, "rls: p0_alpha outside its bounds")
+        require(self.p_beta_min_bar2 <= self.p0_beta_bar2 <= self.p_beta_max_bar2,
+                "rls: p0_beta_bar2 outside its bounds")
+
+
+@dataclass(frozen=True)
+class TptmParams:
+    """Nominal TPTM f_n, bounds of alpha/beta, actuator alignment model, both adapters."""
+
+    method: Literal["independent", "rls"] = param("independent", doc="the adapter the feedforward uses")
+    pressure_bar: tuple[float, ...] = table((0.0, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0),
+                                            "bar", "f_n x axis: target piston pressure")
+    torque_nm: tuple[float, ...] = table((0.0, 0.0, 4.0, 10.0, 26.0, 44.0, 63.0, 102.0, 142.0, 182.0, 262.0, 342.0),
+                                         "Nm", "f_n y axis: clutch torque, zero at and below lambda_n")
+    alpha_min: float = param(0.5, 0.01, 10.0, "-", "lower bound of alpha")
+    alpha_max: float = param(2.0, 0.01, 10.0, "-", "upper bound of alpha")
+    beta_min_bar: float = param(-1.0, -10.0, 10.0, "bar", "lower bound of beta")
+    beta_max_bar: float = param(1.0, -10.0, 10.0, "bar", "upper bound of beta")
+    actuator_delay_s: float = param(0.02, 0.0, 1.0, "s", "alignment: dead time from p_t to the piston pressure")
+    actuator_lag_s: float = param(0.06, 0.0, 5.0, "s", "alignment: first-order lag from p_t to the piston pressure")
+    independent: IndependentParams = IndependentParams()
+    rls: RlsParams = RlsParams()
+
+    def __post_init__(self) -> None:
+        require(self.method in ("independent", "rls"), f"method: must be independent or rls, got {self.method!r}")
+        validate_monotone_table("tptm", self.pressure_bar, self.torque_nm)
+        require(self.torque_nm[0] == 0.0, "tptm torque_nm: must start at 0 (zero torque below lambda_n)")
+        require(self.alpha_min <= 1.0 <= self.alpha_max, "alpha bounds must contain the nominal 1.0")
+        require(self.beta_min_bar <= 0.0 <= self.beta_max_bar, "beta bounds must contain the nominal 0.0")
+
+
+class ActuatorModel:
+    """A[p_t]: dead time (whole ticks) then first-order lag, exact ZOH; the alignment model."""
+
+    __slots__ = ("_ring", "_index", "_a", "_b", "p_bar")
+
+    def __init__(self, delay_s: float, lag_s: float, dt_s: float) -> None:
+        self._ring = [0.0] * round(delay_s / dt_s)
+        self._index = 0
+        if lag_s > 0.0:
+            # d p_a/dt = (p_delayed - p_a) / tau, exact ZOH
+            ad, bd = zoh(np.array([[-1.0 / lag_s]]), np.array([[1.0 / lag_s]]), dt_s)
+            self._a, self._b = float(ad[0, 0]), float(bd[0, 0])
+        else:
+            self._a, self._b = 0.0, 1.0
+        self.p_bar = 0.0
+
+    def step(self, p_t_bar: float) -> float:
+        ring = self._ring
+        if ring:
+            delayed = ring[self._index]
+            ring[self._index] = p_t_bar
+            self._index = (self._index + 1) % len(ring)
+        else:
+            delayed = p_t_bar
+        self.p_bar = self._a * self.p_bar + self._b * delayed
+        return self.p_bar
+
+
+class IndependentAdapter:
+    """Independent estimation of beta (moving averages W26-W28) and alpha (gradient W29-W32)."""
+
+    __slots__ = ("fn", "lambda_n", "dt_s", "_p", "alpha_min", "alpha_max", "beta_min", "beta_max",
+                 "_f_value", "_f_slope", "phi_nm", "slope_nm_bar", "eps_nm", "alpha", "beta", "lambda_bar",
+                 "delta_bar", "n_delta", "m_lambda", "_n", "_u_bar", "_v_bar", "_w_sum", "_rho_bar")
+
+    def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
+                 alpha: float, beta: float, lambda_bar: float, delta_bar: float, n_delta: int,
+                 m_lambda: int) -> None:
+        self.fn = fn
+        self.lambda_n = fn.x_floor
+        self.dt_s = dt_s
+        self._p = params.independent
+        self.alpha_min, self.alpha_max = params.alpha_min, params.alpha_max
+        self.beta_min, self.beta_max = params.beta_min_bar, params.beta_max_bar
+        self._f_value = ObserverFilter(coeffs)
+        self._f_slope = ObserverFilter(coeffs)
+        self.phi_nm = 0.0
+        self.slope_nm_bar = 0.0
+        self.eps_nm = 0.0
+        self.alpha = alpha
+        self.beta = beta
+        self.lambda_bar = lambda_bar
+        self.delta_bar = delta_bar      # delta of the latest closed engagement (W26)
+        self.n_delta = n_delta          # its number of band samples
+        self.m_lambda = m_lambda        # W27 m (capped)
+        # W26 running means of the open engagement: model and measured torque in pressure units
+        self._n = 0
+        self._u_bar = 0.0
+        self._v_bar = 0.0
+        # weighted mean of F[f_n']/phi over the alpha samples: d(ln alpha_hat)/d(beta) of the alpha fit
+        self._w_sum = 0.0
+        self._rho_bar = 0.0
+
+    def step(self, p_a_bar: float, torque_nm: float, data_ok: bool) -> bool:
+        """One tick; returns True if alpha or the band averages were updated."""
+        fn = self.fn
+        z = p_a_bar - self.beta
+        # aligned regressor phi = F[f_n(p_a - beta_hat)] (W29) and its slope F[f_n'(p_a - beta_hat)]
+        phi = self._f_value.step(fn.value(z))
+        slope = self._f_slope.step(fn.derivative(z))
+        self.phi_nm = phi
+        self.slope_nm_bar = slope
+        if not data_ok:
+            return False
+        p = self._p
+        updated = False
+        alpha = self.alpha
+        if phi > p.phi_min_nm:
+            # W30-W31: eps = alpha_hat f_n(p_t - beta_hat) - T_ec_hat, clipped
+            eps = min(max(alpha * phi - torque_nm, -p.eps_max_nm), p.eps_max_nm)
+            self.eps_nm = eps
+            # W32 corrected: d(alpha_hat) = -gamma dt eps phi / (1 + phi^2/mu), projected on the bounds
+            weight = phi * phi / (1.0 + phi * phi / p.mu_nm2)
+            alpha -= p.gamma * self.dt_s * eps * weight / phi
+            self.alpha = alpha = min(max(alpha, self.alpha_min), self.alpha_max)
+            # rho = weighted mean of F[f_n'] / phi, with the gradient's own weights
+            self._w_sum += weight
+            self._rho_bar += weight / self._w_sum * (slope / phi - self._rho_bar)
+            updated = True
+        if p.band_lo_nm < alpha * phi < p.band_hi_nm and slope > 0.0:
+            # W25 on the model torque (noise-free), W26 running means in pressure units
+            n = self._n
+            self._u_bar = n / (n + 1) * self._u_bar + phi / slope / (n + 1)
+            self._v_bar = n / (n + 1) * self._v_bar + torque_nm / slope / (n + 1)
+            self._n = n + 1
+            updated = True
+        return updated
+
+    def end_engagement(self) -> None:
+        """W26-W28 at the end of an engagement, the alpha-beta coupling removed (module docstring)."""
+        p = self._p
+        if self._n >= p.min_band_samples:
+            alpha = self.alpha
+            g = self._u_bar - self._v_bar / alpha
+            # share of its initial error the alpha law removed in this engagement: 1 - exp(-sum gamma dt w)
+            kappa = 1.0 - math.exp(-p.gamma * self.dt_s * self._w_sum)
+            # loop gain between the alpha law and W28, capped (c -> 1: alpha and beta not separable)
+            c = min(max(kappa * self._rho_bar * self._v_bar / alpha, 0.0), p.coupling_max)
+            # W26 result: the x-intercept this engagement sees, d_beta = g / (1 - c)
+            delta = self.lambda_n + self.beta + g / (1.0 - c)
+            m = min(self.m_lambda, p.lambda_avg_max_n)
+            # W27: lambda <- m/(m+1) lambda + 1/(m+1) delta
+            lam = m / (m + 1) * self.lambda_bar + delta / (m + 1)
+            self.m_lambda = min(m + 1, p.lambda_avg_max_n)
+            # W28: beta_hat = lambda_hat - lambda_n, projected on its bounds
+            beta = min(max(lam - self.lambda_n, self.beta_min), self.beta_max)
+            # alpha_hat consistent with the new beta_hat, projected on its bounds
+            alpha *= 1.0 + kappa * self._rho_bar * (beta - self.beta)
+            self.alpha = min(max(alpha, self.alpha_min), self.alpha_max)
+            self.beta = beta
+            self.lambda_bar = self.lambda_n + beta
+            self.delta_bar = delta
+            self.n_delta = self._n
+        self._n = 0
+        self._u_bar = 0.0
+        self._v_bar = 0.0
+        self._w_sum = 0.0
+        self._rho_bar = 0.0
+
+
+class RlsAdapter:
+    """Extended RLS on x = [alpha, beta] (W17-W24) with Joseph form, Q, P bounds and projection."""
+
+    __slots__ = ("fn", "dt_s", "_p", "alpha_min", "alpha_max", "beta_min", "beta_max",
+                 "_f_value", "_f_slope", "_q1", "_q2", "alpha", "beta", "p11", "p12", "p22",
+                 "innovation_nm", "s_nm2", "k_alpha", "k_beta")
+
+    def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
+                 x: tuple[float, float], p: tuple[tuple[float, float], tuple[float, float]]) -> None:
+        self.fn = fn
+        self.dt_s = dt_s
+        self._p = params.rls
+        self.alpha_min, self.alpha_max = params.alpha_min, params.alpha_max
+        self.beta_min, self.beta_max = params.beta_min_bar, params.beta_max_bar
+        self._f_value = ObserverFilter(coeffs)
+        self._f_slope = ObserverFilter(coeffs)
+        # Q per data tick: random walk of the clutch with use
+        self._q1 = params.rls.q_alpha_per_s * dt_s
+        self._q2 = params.rls.q_beta_bar2_per_s * dt_s
+        self.alpha, self.beta = x
+        self.p11, self.p12, self.p22 = p[0][0], p[0][1], p[1][1]
+        self.innovation_nm = 0.0
+        self.s_nm2 = 0.0
+        self.k_alpha = 0.0
+        self.k_beta = 0.0
+
+    def step(self, p_a_bar: float, torque_nm: float, data_ok: bool) -> bool:
+        """One tick; returns True if x was updated."""
+        fn = self.fn
+        z = p_a_bar - self.beta
+        # W21 aligned: dg/dalpha = F[f_n(p - beta)], dg/dbeta = -alpha F[f_n'(p - beta)]
+        h1 = self._f_value.step(fn.value(z))
+        h2 = -self.alpha * self._f_slope.step(fn.derivative(z))
+        if not data_ok or (h1 == 0.0 and h2 == 0.0):
+            return False
+        p = self._p
+        r_nm2 = p.r_nm2
+        p11, p12, p22 = self.p11, self.p12, self.p22
+        ph1 = p11 * h1 + p12 * h2
+        ph2 = p12 * h1 + p22 * h2
+        # W22: S = H P H^T + R, K = P H^T / S
+        s = h1 * ph1 + h2 * ph2 + r_nm2
+        k1 = ph1 / s
+        k2 = ph2 / s
+        # innovation T_ec_hat - g(x, p) with g = alpha f_n(p - beta) (omitted in W24 as printed), clipped
+        innovation = torque_nm - self.alpha * h1
+        limit = p.innovation_clip_sigma * math.sqrt(s)
+        innovation = min(max(innovation, -limit), limit)
+        # W24 corrected: x_k = x_{k-1} + K (T_ec_hat - g(x_{k-1})), projected on the bounds
+        self.alpha = min(max(self.alpha + k1 * innovation, self.alpha_min), self.alpha_max)
+        self.beta = min(max(self.beta + k2 * innovation, self.beta_min), self.beta_max)
+        # W23 Joseph form P = (I - K H) P (I - K H)^T + K R K^T, + Q (departure): it keeps P
+        # symmetric positive semi-definite for any K, also the clipped / projected steps
+        a11 = 1.0 - k1 * h1
+        a12 = -k1 * h2
+        a21 = -k2 * h1
+        a22 = 1.0 - k2 * h2
+        m11 = a11 * p11 + a12 * p12
+        m12 = a11 * p12 + a12 * p22
+        m21 = a21 * p11 + a22 * p12
+        m22 = a21 * p12 + a22 * p22
+        n11 = m11 * a11 + m12 * a12 + r_nm2 * k1 * k1 + self._q1
+        n12 = m11 * a21 + m12 * a22 + r_nm2 * k1 * k2
+        n22 = m21 * a21 + m22 * a22 + r_nm2 * k2 * k2 + self._q2
+        # bounds on P: variances in [min, max], correlation |rho| <= rho_max (positive definite)
+        n11 = min(max(n11, p.p_alpha_min), p.p_alpha_max)
+        n22 = min(max(n22, p.p_beta_min_bar2), p.p_beta_max_bar2)
+        c = p.rho_max * math.sqrt(n11 * n22)
+        self.p11, self.p12, self.p22 = n11, min(max(n12, -c), c), n22
+        self.innovation_nm = innovation
+        self.s_nm2 = s
+        self.k_alpha = k1
+        self.k_beta = k2
+        return True
+
+
+class TptmAdaptation:
+    """Both adapters on one actuator model; ``alpha``/``beta`` are those of the selected method."""
+
+    __slots__ = ("fn", "actuator", "independent", "rls", "use_rls", "alpha", "beta", "active")
+
+    def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
+                 alpha: float, beta: float, lambda_bar: float, delta_bar: float, n_delta: int, m_lambda: int,
+                 rls_x: tuple[float, float], rls_p: tuple[tuple[float, float], tuple[float, float]]) -> None:
+        self.fn = fn
+        self.actuator = ActuatorModel(params.actuator_delay_s, params.actuator_lag_s, dt_s)
+        self.independent = IndependentAdapter(params, fn, coeffs, dt_s, alpha, beta, lambda_bar, delta_bar,
+                                              n_delta, m_lambda)
+        self.rls = RlsAdapter(params, fn, coeffs, dt_s, rls_x, rls_p)
+        self.use_rls = params.method == "rls"
+        self.active = False
+        self._select()
+
+    def _select(self) -> None:
+        source = self.rls if self.use_rls else self.independent
+        self.alpha = source.alpha
+        self.beta = source.beta
+
+    def step(self, p_t_bar: float, torque_nm: float, data_ok: bool) -> None:
+        """One tick: actuator model, both adapters; ``active`` = the selected one updated."""
+        p_a = self.actuator.step(p_t_bar)
+        independent_active = self.independent.step(p_a, torque_nm, data_ok)
+        rls_active = self.rls.step(p_a, torque_nm, data_ok)
+        self.active = rls_active if self.use_rls else independent_active
+        self._select()
+
+    def end_engagement(self) -> None:
+        self.independent.end_engagement()
+        self._select()
+
+    def touch_point_bar(self) -> float:
+        """Learned touch point in target pressure, lambda_n + beta_hat (pre-fill reference)."""
+        return self.fn.x_floor + self.beta

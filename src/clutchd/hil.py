@@ -1,0 +1,160 @@
+"""Closed loop on a bus: the virtual vehicle and clutchd, on one clock.
+
+``run_vehicle`` is the asyncio shell around ``sim.ecus.VirtualVehicle`` (which
+does no I/O): it wakes at the vehicle's next event, sends the frames that are
+due with their simulated timestamps and hands clutchd's frames back to the
+actuator ECU. ``closed_loop`` runs it beside a real ``Service`` on python-can's
+virtual bus and a ``SimClock``: the real encode -> bus -> decode path, as fast as
+the CPU allows, deterministic. The demo and the in-process HIL tests use it;
+``clutchd sim`` uses ``run_vehicle`` alone against a separate ``clutchd run``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import can
+
+from clutchd import config as config_mod
+from clutchd.bus.transport import Receiver
+from clutchd.clock import Clock, SimClock
+from clutchd.config import Config
+from clutchd.core.learned import LearnedState
+from clutchd.core.types import TickInputs, TickOutputs
+from clutchd.service import Service
+from clutchd.sim.ecus import VirtualVehicle, Wire
+from clutchd.sim.scenario import Scenario
+
+_channels = itertools.count()
+
+
+class CandumpRecorder:
+    """``record`` callback writing a candump ``-l`` log (``(ts) iface ID#DATA``) via python-can."""
+
+    def __init__(self, path: str | Path, channel: str):
+        self._writer = can.CanutilsLogWriter(str(path), channel=channel)
+        self._msg = can.Message(is_extended_id=False)
+
+    def __call__(self, t_s: float, arbitration_id: int, data: bytes) -> None:
+        m = self._msg
+        m.timestamp, m.arbitration_id, m.data, m.dlc = t_s, arbitration_id, data, len(data)
+        self._writer.on_message_received(m)
+
+    def close(self) -> None:
+        self._writer.stop()
+
+
+async def run_vehicle(vehicle: VirtualVehicle, bus: can.BusABC, clock: Clock,
+                      until_s: float | None = None,
+                      record: Callable[[float, int, bytes], None] | None = None) -> None:
+    """Play the vehicle on ``bus`` until its scenario ends (or ``until_s`` of scenario time)."""
+    def on_rx(t: float, key: int, data: bytes, is_error: bool) -> None:
+        if is_error:
+            return
+        if record is not None:
+            record(t, key, data)
+        vehicle.on_frame(t - t0, key, data)
+
+    rx = Receiver(bus, on_rx, mode="poll", clock=clock.now)
+    msg = can.Message(is_extended_id=False, dlc=8)
+    t0 = clock.now()
+    end_s = vehicle.scenario.duration_s if until_s is None else until_s
+    while vehicle.t_s < end_s:
+        await clock.sleep_until(t0 + vehicle.next_event_s())
+        t = clock.now() - t0
+        rx.drain()
+        vehicle.step_to(t)
+        for arbitration_id, data, ts in vehicle.frames_due():
+            msg.arbitration_id, msg.data, msg.timestamp = arbitration_id, data, t0 + ts
+            try:
+                bus.send(msg, timeout=0.0)
+            except (can.CanError, OSError):
+                vehicle.counters["bus_send_failed"] = vehicle.counters.get("bus_send_failed", 0) + 1
+                continue
+            if record is not None:
+                record(t0 + ts, arbitration_id, data)
+
+
+@dataclass
+class TickLog:
+    """What clutchd did at every tick, for the HIL assertions and the demo's table."""
+
+    t_s: list[float] = field(default_factory=list)
+    est_clutch_torque_nm: list[float] = field(default_factory=list)
+    target_pressure_bar: list[float] = field(default_factory=list)
+    slope_gain: list[float] = field(default_factory=list)
+    parallel_shift_bar: list[float] = field(default_factory=list)
+    torque_constant: list[float] = field(default_factory=list)
+    ctrl_mode: list[int] = field(default_factory=list)
+    slip_engaged: list[bool] = field(default_factory=list)
+    engagement_count: list[int] = field(default_factory=list)
+
+    def __call__(self, t_s: float, inp: TickInputs, out: TickOutputs) -> None:
+        self.t_s.append(t_s)
+        self.est_clutch_torque_nm.append(out.est_clutch_torque_nm)
+        self.target_pressure_bar.append(out.target_pressure_bar)
+        self.slope_gain.append(out.slope_gain)
+        self.parallel_shift_bar.append(out.parallel_shift_bar)
+        self.torque_constant.append(out.torque_constant)
+        self.ctrl_mode.append(out.ctrl_mode)
+        self.slip_engaged.append(out.slip_engaged)
+        self.engagement_count.append(out.engagement_count)
+
+
+@dataclass
+class ClosedLoopResult:
+    vehicle: VirtualVehicle
+    ticks: TickLog
+    learned: LearnedState
+    service: Service
+
+
+def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedState | None = None,
+                state_path: Path | None = None, duration_s: float | None = None,
+                record: Callable[[float, int, bytes], None] | None = None,
+                progress: Callable[[float, float], None] | None = None) -> ClosedLoopResult:
+    """Run ``scenario`` against clutchd in this process, on simulated time, to its end."""
+    cfg = cfg or config_mod.load()
+    plan, _ = config_mod.compile(cfg)
+    channel = f"clutchd-hil-{next(_channels)}"
+    kwargs = {"interface": "virtual", "channel": channel, "preserve_timestamps": True}
+    daemon_bus, vehicle_bus = can.Bus(**kwargs), can.Bus(**kwargs)
+    vehicle = VirtualVehicle(scenario, Wire.from_dbc(config_mod.resolve_dbc_paths(cfg)))
+    end_s = min(duration_s, scenario.duration_s) if duration_s is not None else scenario.duration_s
+    clock = SimClock()
+    service = Service(cfg, plan, daemon_bus, clock, state_path=state_path, learned=learned,
+                      rx_mode="poll")
+    ticks = TickLog()
+    service.tick_hooks.append(ticks)
+    if progress is not None:
+        service.tick_hooks.append(lambda t, inp, out: progress(t, end_s))
+
+    async def vehicle_task() -> None:
+        try:
+            await run_vehicle(vehicle, vehicle_bus, clock, end_s, record)
+        finally:
+            service.request_stop()
+            clock.unregister()
+
+    async def service_task() -> None:
+        try:
+            await service.run()
+        finally:
+            clock.unregister()
+
+    async def main() -> None:
+        # Both participants register before either sleeps, or time would run ahead.
+        clock.register()
+        clock.register()
+        await asyncio.gather(vehicle_task(), service_task())
+
+    try:
+        asyncio.run(main())
+    finally:
+        daemon_bus.shutdown()
+        vehicle_bus.shutdown()
+    return ClosedLoopResult(vehicle, ticks, service.controller.learned_state(), service)

@@ -1,0 +1,338 @@
+"""The restbus: every ECU clutchd talks to, around one ``Plant``, with no I/O.
+
+``VirtualVehicle(scenario, wire)`` owns the plant and the ECUs and runs them
+on one simulated time line:
+
+    step_to(t_s)     advance to t_s: every ECU task due on the way runs at its own
+                     time (the plant integrated up to it first), truth is recorded
+                     every 10 ms
+    frames_due()     the frames whose transmit time has come: (arbitration_id,
+                     data, timestamp_s), in timestamp order
+    on_frame(t_s, arbitration_id, data)
+                     a frame from clutchd: CCU_1 (E2E-checked like a real actuator
+                     ECU) sets the actuator target; others are counted and ignored
+    command_clutch(t_s, pressure_bar, current_ma)
+                     the same command without a frame (stand-in controllers, tests)
+
+ECUs and what their 10 ms task does (bus.md frames, DBC signal names):
+
+    EMS_1  engine ECU      engine state machine, idle/speed/torque control;
+                           EngSpeed, EngTorqueNom (= c T_e (1+e_rel) + e_abs), EngAirFlow
+    MCU_1  motor inverter  applies the HCU's torque within its limits; MotSpeed, MotTorque
+    TCU_1  transmission    shift schedule and sequence; TransInSpeed (w_c), GearActual, ShiftActive
+    ESC_1  brakes          applies the brake torque; WheelSpeed
+    ECA_1  clutch actuator CCU_1 timeout -> target 0; PistonPos, PistonPress, OilTemp
+    HCU_1  hybrid ctrl     scenario programme (``hcu.py``); ClutchTorqueReq, ClutchModeReq
+
+Each task samples the plant at its start (the last 1 ms plant step), adds the
+sensor noise; the frame is encoded at the DBC's resolution and clamped to its
+range, protected (counter + CRC-8/J1850, ``clutchd.bus.e2e``) and sent after a
+random queueing delay; a few frames are lost (their counter still advances).
+Each ECU's clock runs at its own small ppm error, so frame phases slide.
+Without a ``Wire`` the ECUs still control the vehicle but build no frames
+(plant-only runs, benchmarks).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import random
+from collections.abc import Sequence
+from importlib import resources
+
+from clutchd.bus.codec import FrameCodec, load_database
+from clutchd.bus.e2e import E2E_CRC_ERROR, E2E_COUNTER_JUMP, E2E_COUNTER_REPEAT, NO_COUNTER, Protection
+from clutchd.sim.driveline import Tcu
+from clutchd.sim.engine import RPM_PER_RAD_S, EngineEcu
+from clutchd.sim.hcu import DriveHcu, HcuCommands, IdleSlipHcu
+from clutchd.sim.plant import Plant
+from clutchd.sim.scenario import Scenario
+from clutchd.sim.sensors import EcuTiming
+from clutchd.sim.truth import EngagementCounter, TptmTruth, TruthLog
+
+# Payload signals each ECU fills, in the order its task returns them (bus.md names).
+TX_SIGNALS: dict[str, tuple[str, ...]] = {
+    "EMS_1": ("EngSpeed", "EngTorqueNom", "EngAirFlow"),
+    "MCU_1": ("MotSpeed", "MotTorque"),
+    "TCU_1": ("TransInSpeed", "GearActual", "ShiftActive"),
+    "ESC_1": ("WheelSpeed",),
+    "ECA_1": ("PistonPos", "PistonPress", "OilTemp"),
+    "HCU_1": ("ClutchTorqueReq", "ClutchModeReq"),
+}
+COMMAND_FRAME = "CCU_1"
+COMMAND_SIGNALS = ("TargetPistonPress", "TargetSolCurrent")
+TRUTH_PERIOD_S = 0.01
+
+
+class TxFrame:
+    """One frame an ECU sends: codec, E2E protection and its counter, compiled once."""
+
+    __slots__ = ("frame_id", "codec", "protection", "counter", "ranges")
+
+    def __init__(self, codec: FrameCodec, protection: Protection | None, frame_id: int) -> None:
+        self.frame_id = frame_id
+        self.codec = codec
+        self.protection = protection
+        self.counter = 0
+        self.ranges = codec.ranges
+
+    def build(self, values: Sequence[float]) -> bytes:
+        """Clamp to the DBC ranges, encode (quantize), apply counter + CRC."""
+        clamped = [lo if v < lo else (hi if v > hi else v) for v, (lo, hi) in zip(values, self.ranges)]
+        data = self.codec.encode(clamped)
+        if self.protection is not None:
+            data = self.protection.protect(data, self.counter)
+        self.counter = (self.counter + 1) % 16
+        return data
+
+
+class Wire:
+    """The DBC side of the restbus: one ``TxFrame`` per ECU frame, the CCU_1 decoder."""
+
+    def __init__(self, tx: dict[str, TxFrame], rx_codec: FrameCodec, rx_protection: Protection | None,
+                 rx_id: int) -> None:
+        self.tx = tx
+        self.rx_codec = rx_codec
+        self.rx_protection = rx_protection
+        self.rx_id = rx_id
+
+    @classmethod
+    def from_dbc(cls, files: Sequence[str] | None = None, e2e: bool = True) -> Wire:
+        """Compile from DBC files (default: clutchd's own ``clutchd.dbc``)."""
+        if files is None:
+            files = [str(resources.files("clutchd") / "data" / "clutchd.dbc")]
+        db, _ = load_database(list(files), strict=True)
+        tx = {}
+        for name, signals in TX_SIGNALS.items():
+            msg = db.get_message_by_name(name)
+            tx[name] = TxFrame(FrameCodec(msg, signals), Protection.from_message(msg) if e2e else None,
+                               msg.frame_id)
+        cmd = db.get_message_by_name(COMMAND_FRAME)
+        rx_names = COMMAND_SIGNALS + ((f"{COMMAND_FRAME}_Counter", f"{COMMAND_FRAME}_CRC") if e2e else ())
+        return cls(tx, FrameCodec(cmd, rx_names), Protection.from_message(cmd) if e2e else None,
+                   cmd.frame_id)
+
+
+class _Task:
+    """A periodic ECU task on its own (slightly wrong) clock."""
+
+    __slots__ = ("name", "run", "frame", "period_s", "offset_s", "k")
+
+    def __init__(self, name: str, run, frame: TxFrame | None, period_s: float, timing: EcuTiming) -> None:
+        self.name = name
+        self.run = run
+        self.frame = frame
+        self.period_s = period_s * (1.0 + timing.clock_ppm * 1e-6)
+        self.offset_s = timing.offset_s
+        self.k = 0
+
+    def next_time(self) -> float:
+        return self.offset_s + self.k * self.period_s
+
+
+class VirtualVehicle:
+    """Plant + ECUs + truth (module docstring)."""
+
+    def __init__(self, scenario: Scenario, wire: Wire | None = None) -> None:
+        sc = scenario
+        self.scenario = sc
+        self.wire = wire
+        seed = sc.seed
+        self.plant = plant = Plant(sc.plant)
+        self.ems = EngineEcu(sc.plant.engine, sc.engine_ecu, random.Random(f"{seed}:EMS_map"),
+                             sc.plant.initial.engine_running)
+        self.tcu = Tcu(sc.plant.transmission, sc.plant.initial.gear)
+        self.cmd = HcuCommands()
+        if sc.kind == "idle-slip":
+            self.hcu = IdleSlipHcu(sc.idle_slip)
+        else:
+            self.hcu = DriveHcu(sc.drive, sc.plant.vehicle.mass_kg, sc.plant.vehicle.wheel_radius_m, plant)
+        self.sensors = sc.sensors
+        self.truth = TruthLog()
+        self._tptm = TptmTruth(sc.truth.nominal, sc.plant.clutch.pack_dp_bar, sc.plant.clutch.pack_torque_nm,
+                               sc.plant.actuator.cpm_offset_bar if sc.plant.actuator.command_source == "current"
+                               else 0.0)
+        self._engagements = EngagementCounter(sc.truth)
+        self._torque_constant = 1.0 / sc.engine_ecu.torque_factor
+        self._bus_rng = random.Random(f"{seed}:bus")
+        rb = sc.restbus
+        self._period_s = rb.period_s
+        self._jitter_s = rb.jitter_s
+        self._loss = rb.loss_probability
+        runs = {"EMS_1": self._ems_task, "MCU_1": self._mcu_task, "TCU_1": self._tcu_task,
+                "ESC_1": self._esc_task, "ECA_1": self._eca_task, "HCU_1": self._hcu_task}
+        self._rng = {name: random.Random(f"{seed}:{name}") for name in runs}
+        self._tasks = [_Task(name, run, wire.tx[name] if wire else None, rb.period_s,
+                             rb.timing.get(name, EcuTiming())) for name, run in runs.items()]
+        self._tasks.append(_Task("truth", self._truth_task, None, TRUTH_PERIOD_S, EcuTiming()))
+        self._events = [(task.next_time(), i) for i, task in enumerate(self._tasks)]
+        heapq.heapify(self._events)
+        self.t_s = 0.0
+        self._pending: list[tuple[float, int, bytes]] = []
+        # actuator ECU receive state
+        self.target_pressure_bar = 0.0
+        self._last_rx_s = -math.inf
+        self._last_rx_counter = NO_COUNTER
+        self._timed_out = True
+        self.counters = {"frames_sent": 0, "frames_lost": 0, "cmd_frames": 0, "cmd_crc_errors": 0,
+                         "cmd_counter_repeats": 0, "cmd_counter_jumps": 0, "cmd_bad_length": 0,
+                         "cmd_timeouts": 0, "other_frames": 0}
+
+    @property
+    def done(self) -> bool:
+        return self.t_s >= self.scenario.duration_s
+
+    # -- time line
+    def step_to(self, t_s: float) -> None:
+        """Run every task due at or before ``t_s`` in time order, then integrate to ``t_s``."""
+        events, tasks, plant = self._events, self._tasks, self.plant
+        while events[0][0] <= t_s:
+            t_task, i = heapq.heappop(events)
+            task = tasks[i]
+            plant.advance_to(t_task)
+            values = task.run(t_task)
+            if values is not None and task.frame is not None:
+                self._transmit(task.frame, t_task, values)
+            task.k += 1
+            heapq.heappush(events, (task.next_time(), i))
+        plant.advance_to(t_s)
+        self.t_s = t_s
+
+    def _transmit(self, frame: TxFrame, t_task: float, values: Sequence[float]) -> None:
+        data = frame.build(values)
+        if self._bus_rng.random() < self._loss:
+            self.counters["frames_lost"] += 1
+            return
+        self.counters["frames_sent"] += 1
+        self._pending.append((t_task + self._bus_rng.uniform(0.0, self._jitter_s), frame.frame_id, data))
+
+    def frames_due(self) -> list[tuple[int, bytes, float]]:
+        """Frames whose transmit time is at or before the current time, oldest first."""
+        if not self._pending:
+            return []
+        self._pending.sort()
+        t = self.t_s
+        n = 0
+        while n < len(self._pending) and self._pending[n][0] <= t:
+            n += 1
+        due, self._pending = self._pending[:n], self._pending[n:]
+        return [(fid, data, ts) for ts, fid, data in due]
+
+    # -- clutchd -> actuator ECU
+    def on_frame(self, t_s: float, arbitration_id: int, data: bytes) -> None:
+        """A frame from clutchd (CCU_1 drives the actuator; others are only counted)."""
+        wire = self.wire
+        if wire is None or arbitration_id != wire.rx_id:
+            self.counters["other_frames"] += 1
+            return
+        if len(data) != wire.rx_codec.length:
+            self.counters["cmd_bad_length"] += 1
+            return
+        values = wire.rx_codec.decode(data)
+        if wire.rx_protection is not None:
+            counter, crc = int(values[2]), int(values[3])
+            result = wire.rx_protection.check(data, counter, crc, self._last_rx_counter)
+            if result == E2E_CRC_ERROR:
+                self.counters["cmd_crc_errors"] += 1
+                return
+            if result == E2E_COUNTER_REPEAT:
+                self.counters["cmd_counter_repeats"] += 1
+                return
+            if result == E2E_COUNTER_JUMP:
+                self.counters["cmd_counter_jumps"] += 1
+            self._last_rx_counter = counter
+        self.counters["cmd_frames"] += 1
+        self.command_clutch(t_s, values[0], values[1])
+
+    def command_clutch(self, t_s: float, pressure_bar: float, current_ma: float) -> None:
+        """A clutch command as the actuator ECU receives it (after its dead time it acts)."""
+        act = self.plant.actuator
+        self.target_pressure_bar = pressure_bar
+        self._last_rx_s = t_s
+        self._timed_out = False
+        act.command(t_s, act.target_from_frame(pressure_bar, current_ma))
+
+    # -- ECU tasks: control first, then (with a wire) the sampled frame values
+    def _ems_task(self, t: float):
+        plant, ems = self.plant, self.ems
+        plant.t_ind_req_nm, plant.hsg_torque_nm = ems.task(self._period_s, plant.w_e)
+        torque_nom = ems.report_torque(t, plant.eng_torque_nm)
+        if self.wire is None:
+            return None
+        rng, s = self._rng["EMS_1"], self.sensors
+        rpm = plant.w_e * RPM_PER_RAD_S
+        if rpm > 0.0:
+            rpm += rng.gauss(0.0, s.eng_speed_rpm)
+        air = plant.params.engine.air_flow_kg_h(plant.t_ind_nm, plant.w_e) * (1.0 + rng.gauss(0.0, s.air_flow_rel))
+        return (rpm, torque_nom, air)
+
+    def _mcu_task(self, t: float):
+        plant = self.plant
+        motor = plant.params.motor
+        plant.motor_torque_nm = motor.limit_nm(self.cmd.motor_torque_nm, plant.w_m)
+        if self.wire is None:
+            return None
+        rng, s = self._rng["MCU_1"], self.sensors
+        return (plant.w_m * RPM_PER_RAD_S + rng.gauss(0.0, s.mot_speed_rpm),
+                motor.torque_report_gain * plant.motor_torque_nm + rng.gauss(0.0, s.mot_torque_nm))
+
+    def _tcu_task(self, t: float):
+        plant, tcu = self.plant, self.tcu
+        tcu.task(self._period_s, plant.vehicle_speed_kph, self.cmd.shift_inhibit, plant)
+        if self.wire is None:
+            return None
+        rng = self._rng["TCU_1"]
+        return (plant.w_c * RPM_PER_RAD_S + rng.gauss(0.0, self.sensors.trans_in_speed_rpm),
+                tcu.gear_signal, 1.0 if tcu.shift_active else 0.0)
+
+    def _esc_task(self, t: float):
+        plant = self.plant
+        plant.brake_torque_nm = min(max(self.cmd.brake_torque_nm, 0.0), plant.params.vehicle.max_brake_torque_nm)
+        if self.wire is None:
+            return None
+        s = self.sensors
+        rpm = abs(plant.w_w) * RPM_PER_RAD_S
+        rpm = rpm + self._rng["ESC_1"].gauss(0.0, s.wheel_speed_rpm) if rpm >= s.wheel_speed_dropout_rpm else 0.0
+        return (rpm,)
+
+    def _eca_task(self, t: float):
+        act = self.plant.actuator
+        if not self._timed_out and t - self._last_rx_s > act.params.command_timeout_s:
+            # no valid command: the actuator ECU de-energises the valve (normally open clutch)
+            self._timed_out = True
+            self.counters["cmd_timeouts"] += 1
+            act.command(t, 0.0)
+        if self.wire is None:
+            return None
+        rng, s, plant = self._rng["ECA_1"], self.sensors, self.plant
+        return (plant.piston_position_mm() + rng.gauss(0.0, s.piston_pos_mm),
+                act.p_actual_bar + rng.gauss(0.0, s.piston_press_bar),
+                plant.pack.oil_temp_degc + rng.gauss(0.0, s.oil_temp_degc))
+
+    def _hcu_task(self, t: float):
+        self.hcu.task(t, self._period_s, self.plant, self.ems, self.tcu, self.cmd)
+        if self.wire is None:
+            return None
+        return (self.cmd.clutch_torque_req_nm, float(self.cmd.clutch_mode_req))
+
+    def _truth_task(self, t: float):
+        plant, pack, act = self.plant, self.plant.pack, self.plant.actuator
+        cap = plant.clutch_capacity_nm
+        eng = self._engagements
+        eng.update(cap)
+        tcu = self.tcu
+        self.truth.append((
+            t, plant.clutch_torque_nm, cap, self._tptm.alpha(pack.friction_gain),
+            self._tptm.beta_bar(pack.kiss_bar, act.play_bar), pack.kiss_bar - self._tptm.lambda_n_bar,
+            act.play_bar, act.offset_bar, self._torque_constant,
+            1.0 if plant.ec_locked else 0.0, 1.0 if eng.engaged else 0.0,
+            float(eng.engagements), float(eng.disengagements), plant.w_e - plant.w_m,
+            plant.w_e, plant.w_m, plant.w_c, plant.w_w,
+            plant.eng_torque_nm, self.ems.last_nominal_torque_nm, plant.motor_torque_nm, plant.output_torque_nm,
+            self.target_pressure_bar, act.p_cmd_bar, act.p_actual_bar, plant.piston_position_mm(),
+            pack.pack_temp_degc, pack.oil_temp_degc,
+            float(tcu.gear_signal), 1.0 if tcu.shift_active else 0.0, plant.vehicle_speed_kph,
+            self.cmd.clutch_torque_req_nm, float(self.cmd.clutch_mode_req),
+        ))
+        return None

@@ -1,0 +1,52 @@
+"""Helpers of the bus tests: paths, a reference CRC, an ECU encoder independent of clutchd's codec."""
+
+from __future__ import annotations
+
+import itertools
+import pathlib
+
+import can
+import cantools
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+CLUTCHD_DBC = REPO / "dbc" / "clutchd.dbc"
+REAL_DATA = pathlib.Path("/work/shared/data/real")
+TOYOTA_DBCS = [REAL_DATA / n for n in ("_toyota_2017.dbc", "_toyota_adas_standard.dbc",
+                                       "toyota_new_mc_pt.dbc")]
+
+
+def reference_crc8_j1850(data: bytes) -> int:
+    """Bit-by-bit CRC-8/SAE-J1850 straight from its definition (no table), for cross-checks."""
+    crc = 0xFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+class Ecu:
+    """Sends clutchd's input frames the way bus.md says, using cantools only (not clutchd's codec)."""
+
+    def __init__(self, db: cantools.database.Database) -> None:
+        self.db = db
+        self.counters = {m.name: itertools.count() for m in db.messages}
+
+    def payload(self, frame: str, values: dict[str, float], counter: int | None = None,
+                corrupt_crc: bool = False) -> bytes:
+        message = self.db.get_message_by_name(frame)
+        if counter is None:
+            counter = next(self.counters[frame]) % 16
+        signals = {s.name: 0 for s in message.signals}
+        signals.update(values)
+        signals[f"{frame}_Counter"] = counter
+        signals[f"{frame}_CRC"] = 0
+        zeroed = message.encode(signals, strict=False)
+        crc = reference_crc8_j1850(message.frame_id.to_bytes(2, "little") + zeroed)
+        signals[f"{frame}_CRC"] = crc ^ 0x01 if corrupt_crc else crc
+        return message.encode(signals, strict=False)
+
+    def message(self, frame: str, values: dict[str, float], t_s: float = 0.0, **kw) -> can.Message:
+        msg = self.db.get_message_by_name(frame)
+        return can.Message(timestamp=t_s, arbitration_id=msg.frame_id, is_extended_id=False,
+                           data=self.payload(frame, values, **kw))

@@ -1,0 +1,511 @@
+"""Engine net torque compensation (netorque.py) against a synthetic parallel hybrid.
+
+The synthetic vehicle below integrates the driveline *forward* (1 ms Euler steps, stick-slip
+engine clutch, slipping-clutch gear shifts, compliant output shaft, road load) and shares no
+code or formula with the estimator, which works *backward* from 10 ms bus-like samples.
+
+One 12 s cycle, gear 3 and 4 alternating (a shift opens every cycle after the first):
+
+    0.0-0.5   shift (GearActual 15, ShiftActive 1), EV mode, engine idling
+    1.5-2.65  engagement: piston fills to the touch point (5.5 mm) in 0.15 s, then presses
+              the pack to 8 mm; the engine ramps 0 -> 100 Nm and is dragged up to the motor
+              speed by the slipping clutch, then locks
+    3.5-7.5   HEV, engine load point shift 100 -> 140 Nm (period 2 sees this)
+    9.0-9.95  disengagement: engine 140 -> 0 Nm while the piston retracts
+    10-12     EV, engine back to idle
+
+The hybrid controller takes only 70 % of the engine torque off the motor, so the output
+shaft torque changes too. The ECU's nominal torque is the true torque times c, so the
+torque constant to learn is l = 1/c.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from clutchd.core.netorque import (
+    DISCARD_REASONS,
+    DrivelineParams,
+    FilteredSignal,
+    NetTorqueEstimator,
+    NetTorqueParams,
+    PeriodRecord,
+)
+from clutchd.core.types import TickInputs
+
+RPM = 2.0 * math.pi / 60.0
+G_M_S2 = 9.81
+DT_S = 0.01
+PLANT_STEP_S = 0.001
+
+# ---- the synthetic vehicle's truth (DESIGN.md numbers) ----
+J_E_KGM2 = 0.18
+J_MC_KGM2 = 0.07 + 0.05
+GEAR_RATIOS = (4.212, 2.637, 1.800, 1.386, 1.000, 0.772)
+FINAL_DRIVE = 3.195
+K_O_NM_PER_RAD = 12000.0
+B_O_NM_S_PER_RAD = 60.0
+R_W_M = 0.317
+MASS_KG = 1650.0
+J_V_KGM2 = MASS_KG * R_W_M ** 2 + 3.0          # vehicle + wheels, at the wheel
+K_RR, RHO_KG_M3, C_D, AREA_M2 = 0.010, 1.2, 0.29, 2.2
+TOUCH_MM = 5.5
+CAPACITY_NM_PER_MM = 100.0                     # clutch torque capacity past the touch point
+W_IDLE_RAD_S = 800.0 * RPM
+K_IDLE_NM_S_PER_RAD = 2.0                      # engine idle speed controller (P)
+IDLE_TORQUE_NM = (-30.0, 60.0)
+W_CRUISE_RAD_S = 48.0                          # wheel speed, about 55 km/h
+K_DRIVER_NM_S_PER_RAD = 150.0                  # driver speed controller, at the wheel
+SPLIT = 0.7                                    # share of engine torque taken off the motor
+SYNC_TAU_S = 0.08                              # motor speed synchronization during a shift
+CYCLE_S = 12.0
+SHIFT_LOCK_S = 0.4                             # oncoming gear locks
+SHIFT_FLAG_S = 0.5                             # TCU reports the shift until here
+N_CYCLES = 10                                  # 20 period-1 periods, 10 period-2 periods
+
+# Synthetic piston geometry: the period-1 window ends 0.5 mm past the touch point, while
+# the engine is still slipping hard, so the inertia terms of N7 decide the result.
+PARAMS_P1 = NetTorqueParams(period="period1", L1_mm=0.5, L2_mm=6.0)
+PARAMS_P2 = NetTorqueParams(period="period2")
+DRIVELINE = DrivelineParams()
+
+
+def _ramp(x: float, x0: float, x1: float, y0: float, y1: float) -> float:
+    if x <= x0:
+        return y0
+    if x >= x1:
+        return y1
+    return y0 + (y1 - y0) * (x - x0) / (x1 - x0)
+
+
+def _piston_mm(tau: float) -> float:
+    if tau < 1.65:
+        return _ramp(tau, 1.5, 1.65, 0.0, TOUCH_MM)
+    if tau < 9.0:
+        return _ramp(tau, 1.65, 2.65, TOUCH_MM, 8.0)
+    if tau < 9.8:
+        return _ramp(tau, 9.0, 9.8, 8.0, TOUCH_MM)
+    return _ramp(tau, 9.8, 9.95, TOUCH_MM, 0.0)
+
+
+def _engine_nm(tau: float, w_e: float) -> float:
+    """True engine net torque: torque mode from engagement to disengagement, else idle."""
+    if not 1.5 <= tau < 10.0:
+        lo, hi = IDLE_TORQUE_NM
+        return min(max(K_IDLE_NM_S_PER_RAD * (W_IDLE_RAD_S - w_e), lo), hi)
+    if tau < 3.5:
+        return _ramp(tau, 1.55, 2.15, 0.0, 100.0)
+    if tau < 9.0:
+        return _ramp(tau, 3.5, 7.5, 100.0, 140.0)
+    return _ramp(tau, 9.0, 9.8, 140.0, 0.0)
+
+
+def _road_nm(w_w: float) -> float:
+    v = w_w * R_W_M
+    return R_W_M * (K_RR * MASS_KG * G_M_S2 + 0.5 * RHO_KG_M3 * C_D * AREA_M2 * v * v)
+
+
+@lru_cache(maxsize=None)
+def simulate(c: float, n_cycles: int = N_CYCLES) -> dict[str, np.ndarray]:
+    """True signals sampled every DT_S; T_e_nom = c * true engine torque."""
+    sub = round(DT_S / PLANT_STEP_S)
+    h = DT_S / sub
+    gears = [3 if n % 2 == 0 else 4 for n in range(n_cycles)]
+    w_w = W_CRUISE_RAD_S
+    w_m = W_CRUISE_RAD_S * GEAR_RATIOS[gears[0] - 1] * FINAL_DRIVE
+    w_e = W_IDLE_RAD_S
+    theta = _road_nm(W_CRUISE_RAD_S) / K_O_NM_PER_RAD      # shaft twist at the wheel
+    locked, slip_dir, was_shifting, t_held = False, -1.0, False, 0.0
+    names = ("t", "w_e", "w_m", "w_w", "T_m", "T_e_nom", "gear", "shift", "d_a", "acc_e")
+    rows: list[tuple[float, ...]] = []
+    for k in range(int(round(n_cycles * CYCLE_S / DT_S))):
+        for s in range(sub):
+            t = (k * sub + s) * h
+            n = min(int(t // CYCLE_S), n_cycles - 1)
+            tau = t - n * CYCLE_S
+            gear = gears[n]
+            shifting = n > 0 and gears[n - 1] != gear and tau < SHIFT_LOCK_S
+            i_tf = GEAR_RATIOS[gear - 1] * FINAL_DRIVE
+            d_a = _piston_mm(tau)
+            cap = CAPACITY_NM_PER_MM * max(0.0, d_a - TOUCH_MM)
+            T_e = _engine_nm(tau, w_e)
+            T_drv = (_road_nm(w_w) + K_DRIVER_NM_S_PER_RAD * (W_CRUISE_RAD_S - w_w)) / i_tf
+            if shifting:
+                # oncoming clutch slips with the torque held from before the shift; the motor
+                # synchronizes; the transmission output is a massless node on the shaft
+                if not was_shifting:
+                    t_held = T_drv
+                T_m = t_held + J_MC_KGM2 * (w_w * i_tf - w_m) / SYNC_TAU_S
+                T_o = t_held * i_tf
+                acc_e = T_e / J_E_KGM2                     # engine clutch open
+                acc_m = (T_m - t_held) / J_MC_KGM2
+                twist_rate = (T_o - K_O_NM_PER_RAD * theta) / B_O_NM_S_PER_RAD
+            else:
+                T_o = B_O_NM_S_PER_RAD * (w_m / i_tf - w_w) + K_O_NM_PER_RAD * theta
+                if locked:
+                    T_m = T_drv - SPLIT * T_e
+                    acc_e = acc_m = (T_e + T_m - T_o / i_tf) / (J_E_KGM2 + J_MC_KGM2)
+                    T_ec = T_e - J_E_KGM2 * acc_e
+                    if abs(T_ec) > cap:
+                        locked, slip_dir = False, math.copysign(1.0, T_ec)
+                else:
+                    T_ec = cap * slip_dir
+                    T_m = T_drv - SPLIT * T_ec
+                    acc_e = (T_e - T_ec) / J_E_KGM2
+                    acc_m = (T_ec + T_m - T_o / i_tf) / J_MC_KGM2
+            was_shifting = shifting
+            if s == 0:
+                flag = n > 0 and gears[n - 1] != gear and tau < SHIFT_FLAG_S
+                rows.append((t, w_e, w_m, w_w, T_m, c * T_e, 15.0 if flag else float(gear),
+                             1.0 if flag else 0.0, d_a, acc_e))
+            w_e_new = w_e + h * acc_e
+            w_m_new = w_m + h * acc_m
+            w_w_new = w_w + h * (T_o - _road_nm(w_w)) / J_V_KGM2
+            if shifting:
+                theta += h * twist_rate
+            else:
+                theta += 0.5 * h * ((w_m + w_m_new) / i_tf - w_w - w_w_new)
+                if not locked and (w_e_new - w_m_new) * slip_dir <= 0.0:
+                    # slip crossed zero: stick if the clutch can carry the locked torque
+                    acc = (T_e + T_drv - SPLIT * T_e - T_o / i_tf) / (J_E_KGM2 + J_MC_KGM2)
+                    if cap > 0.0 and abs(T_e - J_E_KGM2 * acc) <= cap:
+                        locked = True
+                        w_e_new = w_m_new = ((J_E_KGM2 * w_e_new + J_MC_KGM2 * w_m_new)
+                                             / (J_E_KGM2 + J_MC_KGM2))
+                    else:
+                        slip_dir = -slip_dir
+            w_e, w_m, w_w = w_e_new, w_m_new, w_w_new
+    cols = np.array(rows).T
+    return {name: cols[i] for i, name in enumerate(names)}
+
+
+def measure(true: dict[str, np.ndarray], noise_rad_s: float = 0.0, wheel_noise_rad_s: float = 0.0,
+            wheel_bias_rad_s: float = 0.0, seed: int = 0) -> dict[str, list[float]]:
+    """Bus view of the truth: noise, wheel speed bias, bus.md resolutions."""
+    rng = np.random.default_rng(seed)
+    n = len(true["t"])
+
+    def quant(x: np.ndarray, lsb: float) -> list[float]:
+        return (np.round(x / lsb) * lsb).tolist()
+
+    return {
+        "t": true["t"].tolist(),
+        "w_e": quant(true["w_e"] + noise_rad_s * rng.standard_normal(n), 0.25 * RPM),
+        "w_m": quant(true["w_m"] + noise_rad_s * rng.standard_normal(n), 0.5 * RPM),
+        "w_t": quant(true["w_m"] + noise_rad_s * rng.standard_normal(n), 0.25 * RPM),
+        "w_w": quant(true["w_w"] + wheel_bias_rad_s + wheel_noise_rad_s * rng.standard_normal(n),
+                     0.05 * RPM),
+        "T_m": quant(true["T_m"], 0.1),
+        "T_e_nom": quant(true["T_e_nom"], 0.1),
+        "gear": true["gear"].tolist(),
+        "shift": true["shift"].tolist(),
+        "d_a": quant(true["d_a"], 0.001),
+    }
+
+
+def run(params: NetTorqueParams, bus: dict[str, list[float]], faults=None, l_hat: float = 1.0):
+    """Feed every tick; return the estimator and (record, l_hat, l_avg) per closed period.
+
+    ``faults``: optional ``{tick: callable(inp)}`` applied after the tick's sample is set.
+    """
+    est = NetTorqueEstimator(params, DRIVELINE, DT_S, l_hat=l_hat)
+    inp = TickInputs()
+    history: list[tuple[PeriodRecord, float, float]] = []
+    last = None
+    keys = ("t", "w_e", "w_m", "w_t", "w_w", "T_m", "T_e_nom", "gear", "shift", "d_a")
+    for k, (t, w_e, w_m, w_t, w_w, T_m, T_e, gear, shift, d_a) in enumerate(
+            zip(*(bus[key] for key in keys))):
+        inp.t_s = t
+        inp.eng_speed_rad_s = w_e
+        inp.mot_speed_rad_s = w_m
+        inp.trans_in_speed_rad_s = w_t
+        inp.wheel_speed_rad_s = w_w
+        inp.mot_torque_nm = T_m
+        inp.eng_torque_nom_nm = T_e
+        inp.gear = gear
+        inp.shift_active = shift
+        inp.piston_pos_mm = d_a
+        inp.measurements_valid = True
+        if faults and k in faults:
+            faults[k](inp)
+        est.step(inp)
+        if est.last_period is not last:
+            last = est.last_period
+            history.append((last, est.l_hat, est.l_avg))
+    return est, history
+
+
+# ------------------------------------------------------------------ the filter
+
+def test_filtered_signal_is_the_exact_zoh_of_the_double_pole():
+    from scipy.signal import cont2discrete
+
+    w0 = 2.0 * math.pi * 5.0
+    A = np.array([[0.0, 1.0], [-w0 * w0, -2.0 * w0]])
+    B = np.array([[0.0], [w0 * w0]])
+    Ad, Bd, *_ = cont2discrete((A, B, np.eye(2), np.zeros((2, 1))), DT_S, method="zoh")
+    f = FilteredSignal(w0, DT_S)
+    x = np.zeros(2)
+    rng = np.random.default_rng(3)
+    for u in rng.standard_normal(200):
+        f.update(float(u))
+        x = Ad @ x + Bd[:, 0] * u
+        assert f.y == pytest.approx(x[0], abs=1e-12)
+        assert f.v == pytest.approx(x[1], abs=1e-9)
+
+
+def test_slope_of_speed_equals_mid_tick_torque_exactly():
+    """J (w_k - w_{k-1})/dt = (T_k + T_{k-1})/2 survives the filter (why mid-tick)."""
+    w0 = 2.0 * math.pi * 5.0
+    J = 0.18
+    fw, fT = FilteredSignal(w0, DT_S), FilteredSignal(w0, DT_S)
+    fw.reset(0.0)
+    fT.reset(0.0)
+    # a torque that ramps, holds, then drops: w is its exact trapezoid integral
+    T = [min(4000.0 * k * DT_S, 150.0) if k < 60 else 20.0 for k in range(120)]
+    w = 0.0
+    worst_state = 0.0
+    for k in range(1, 120):
+        w += DT_S * 0.5 * (T[k] + T[k - 1]) / J
+        fw.update(w)
+        fT.update(T[k])
+        assert J * fw.slope == pytest.approx(fT.mid, abs=1e-9)
+        worst_state = max(worst_state, abs(J * fw.v - fT.y))
+    # the derivative *state* sampled at ticks does not satisfy the identity (> 1 Nm off)
+    assert worst_state > 1.0
+
+
+# ------------------------------------------------------------------ convergence
+
+@pytest.mark.parametrize("c", [0.7, 1.0, 1.5])
+def test_l_hat_converges_to_inverse_of_c_within_20_periods(c):
+    true = simulate(c)
+    est, history = run(PARAMS_P1, measure(true))
+    l_true = 1.0 / c
+    accepted = [(r, lh, la) for r, lh, la in history if r.accepted]
+    assert len(accepted) == len(history) == 20          # clean data: nothing discarded
+    # each period's backward change alone (N7, N10, N11 corrected) measures 1/c to 1.5 %
+    for r, _, _ in accepted:
+        assert abs(abs(r.dT_e_back_nm / r.dT_e_nom_nm) / l_true - 1.0) < 0.015
+    errors = [abs(lh - l_true) for _, lh, _ in accepted]
+    # first period after which l_hat stays within 0.03 of 1/c
+    settled = next(i for i in range(len(errors)) if max(errors[i:]) < 0.03) + 1
+    assert settled <= 20
+    assert errors[-1] < 0.03
+    assert abs(est.l_avg - l_true) < 0.03
+    assert est.n_periods == 20
+    # the engagement windows end with the engine slipping hard: the inertia terms are large,
+    # so the printed sign of N11 would put dT_e_back off by far more than the tolerance
+    t = true["t"]
+    for r, _, _ in accepted:
+        if r.dT_e_nom_nm > 0.0:
+            k1 = int(round(r.t_end_s / DT_S))
+            assert t[k1] == pytest.approx(r.t_end_s)
+            assert true["w_m"][k1] - true["w_e"][k1] > 50.0
+            assert J_E_KGM2 * true["acc_e"][k1] > 0.5 * abs(r.dT_e_nom_nm / c)
+
+
+def test_period1_holds_under_noise_and_shaft_drift_while_period2_drifts():
+    """The paper's finding (N Figs. 8-9): short, large changes survive the integral drift."""
+    # speed noise ~1 LSB rms plus a 1 mrad/s wheel speed bias: the shaft integral of N10
+    # gains a spurious 12 Nm/s at the wheel
+    bus = measure(simulate(1.0), noise_rad_s=0.02, wheel_noise_rad_s=0.005,
+                  wheel_bias_rad_s=0.001, seed=7)
+    est1, hist1 = run(PARAMS_P1, bus)
+    est2, hist2 = run(PARAMS_P2, bus)
+    dev1 = [abs(lh - 1.0) for r, lh, _ in hist1 if r.accepted]
+    dev2 = [abs(lh - 1.0) for r, lh, _ in hist2 if r.accepted]
+    assert len(dev1) == 20 and len(dev2) >= 8
+    assert max(dev1) < 0.05
+    assert abs(est1.l_avg - 1.0) < 0.02
+    # period 2 (6 s, 40 Nm) integrates the bias ~17x longer for a smaller change: it drifts
+    assert dev2[-1] > 0.15
+    assert dev2[-1] > dev2[0]
+    print(f"\nperiod1 max |l_hat-1| = {max(dev1):.3f}, l_avg err = {abs(est1.l_avg - 1):.3f}; "
+          f"period2 final |l_hat-1| = {dev2[-1]:.3f}")
+
+
+def test_both_periods_together_feed_one_torque_constant():
+    params = NetTorqueParams(period="both", L1_mm=0.5, L2_mm=6.0)
+    est, history = run(params, measure(simulate(0.7)))
+    kinds = [r.kind for r, _, _ in history if r.accepted]
+    assert kinds.count("period1") == 20 and kinds.count("period2") == 10
+    assert est.n_periods == 30
+    assert abs(est.l_hat - 1.0 / 0.7) < 0.03
+
+
+# ------------------------------------------------------------------ bad data
+
+def _nan(field):
+    return lambda inp: setattr(inp, field, math.nan)
+
+
+def _set(field, value):
+    return lambda inp: setattr(inp, field, value)
+
+
+def _add(field, value):
+    return lambda inp: setattr(inp, field, getattr(inp, field) + value)
+
+
+FAULTS = (   # (name, tick fault, ticks it lasts, expected reason)
+    ("engine speed missing", _nan("eng_speed_rad_s"), 3, "invalid_data"),
+    ("frames stale", _set("measurements_valid", False), 5, "invalid_data"),
+    ("wheel speed inf", _set("wheel_speed_rad_s", math.inf), 1, "invalid_data"),
+    ("nominal torque missing", _nan("eng_torque_nom_nm"), 2, "invalid_data"),
+    ("speed garbage", _set("trans_in_speed_rad_s", 1e5), 1, "invalid_data"),
+    ("wheel speed jump 40 rad/s", _add("wheel_speed_rad_s", 40.0), 1, "invalid_data"),
+    ("piston position missing", _nan("piston_pos_mm"), 2, "invalid_data"),
+    ("wheel spike 10 rad/s", _add("wheel_speed_rad_s", 10.0), 1, "implausible"),
+    ("between gears", _set("gear", 15.0), 2, "shift"),
+    ("shift flag", _set("shift_active", 1.0), 2, "shift"),
+    ("neutral", _set("gear", 0.0), 2, "no_gear"),
+    ("other gear", _set("gear", 5.0), 2, "gear_change"),
+)
+
+
+def test_bad_data_inside_a_period_never_moves_l_hat():
+    bus = measure(simulate(0.7))
+    clean, clean_hist = run(PARAMS_P1, bus)
+    windows = [(r.t_start_s, r.t_end_s) for r, _, _ in clean_hist]
+    n_clean = 8                                            # periods left clean
+    faults = {}
+    for (t0, t1), (_, fault, ticks, _) in zip(windows[n_clean:], FAULTS):
+        k_mid = int(round(0.5 * (t0 + t1) / DT_S))
+        for k in range(k_mid, k_mid + ticks):
+            faults[k] = fault
+    assert len(windows) - n_clean == len(FAULTS)
+    est, hist = run(PARAMS_P1, bus, faults)
+
+    l_before = hist[n_clean - 1][1]
+    avg_before = hist[n_clean - 1][2]
+    for (r, lh, la), (name, _, _, reason) in zip(hist[n_clean:], FAULTS):
+        assert not r.accepted, name
+        assert r.reason == reason, name
+        assert lh == l_before and la == avg_before, name   # bit for bit
+    assert len(hist) == len(clean_hist)                    # one record per window, no splits
+    assert est.n_periods == n_clean
+    expected = {reason: 0 for reason in DISCARD_REASONS}
+    for *_, reason in FAULTS:
+        expected[reason] += 1
+    assert est.n_discarded == expected
+    # the same windows, clean, do move l_hat: the faults were what stopped them
+    assert clean.n_periods == n_clean + len(FAULTS)
+    assert clean.l_hat != l_before
+
+
+def _steady_inputs(gear: int = 3, T_e_nom: float = 50.0, d_a: float = 0.0) -> TickInputs:
+    """A cruising vehicle whose shaft neither twists nor relaxes."""
+    i_tf = GEAR_RATIOS[gear - 1] * FINAL_DRIVE
+    return TickInputs(t_s=0.0, eng_speed_rad_s=W_CRUISE_RAD_S * i_tf, eng_torque_nom_nm=T_e_nom,
+                      mot_speed_rad_s=W_CRUISE_RAD_S * i_tf, mot_torque_nm=10.0,
+                      trans_in_speed_rad_s=W_CRUISE_RAD_S * i_tf, gear=float(gear),
+                      shift_active=0.0, wheel_speed_rad_s=W_CRUISE_RAD_S, piston_pos_mm=d_a,
+                      measurements_valid=True)
+
+
+def _advance(est: NetTorqueEstimator, inp: TickInputs, seconds: float) -> None:
+    for _ in range(int(round(seconds / DT_S))):
+        inp.t_s += DT_S
+        est.step(inp)
+
+
+def test_constant_torque_period_is_discarded_as_small_change():
+    est = NetTorqueEstimator(PARAMS_P1, DRIVELINE, DT_S, l_hat=1.2)
+    inp = _steady_inputs()
+    _advance(est, inp, 1.0)
+    inp.piston_pos_mm = 3.0
+    _advance(est, inp, 0.5)
+    inp.piston_pos_mm = 8.0
+    _advance(est, inp, 0.1)
+    assert est.n_discarded["small_change"] == 1
+    assert est.last_period.reason == "small_change"
+    assert est.last_period.dT_e_nom_nm == pytest.approx(0.0, abs=1e-9)
+    assert est.l_hat == 1.2 and est.n_periods == 0
+
+
+def test_stuck_piston_gives_one_too_long_period_and_waits_for_the_window_to_end():
+    est = NetTorqueEstimator(PARAMS_P1, DRIVELINE, DT_S)
+    inp = _steady_inputs()
+    _advance(est, inp, 1.0)
+    inp.piston_pos_mm = 3.0
+    _advance(est, inp, 3.0 * PARAMS_P1.period1_max_s)
+    assert est.n_discarded["too_long"] == 1
+    assert not est.active                      # cut, and no new period while still inside
+    rec = est.last_period
+    assert rec.t_end_s - rec.t_start_s == pytest.approx(PARAMS_P1.period1_max_s, abs=2 * DT_S)
+    inp.piston_pos_mm = 0.0
+    _advance(est, inp, 0.1)
+    inp.piston_pos_mm = 3.0
+    _advance(est, inp, 0.1)
+    assert est.active                          # the next window opens a new period
+
+
+def test_period_right_after_missing_data_is_unsettled():
+    est = NetTorqueEstimator(PARAMS_P1, DRIVELINE, DT_S)
+    inp = _steady_inputs()
+    _advance(est, inp, 1.0)
+    inp.measurements_valid = False
+    _advance(est, inp, 0.1)
+    inp.measurements_valid = True
+    _advance(est, inp, 0.5 * PARAMS_P1.filter_settle_s)
+    inp.piston_pos_mm = 3.0
+    _advance(est, inp, 0.5)
+    inp.piston_pos_mm = 8.0
+    _advance(est, inp, 0.1)
+    assert est.last_period.reason == "unsettled"
+    assert est.n_discarded["unsettled"] == 1
+
+
+# ------------------------------------------------------------------ interface
+
+def test_observer_gets_the_configured_value_and_compensated_torque():
+    inp = _steady_inputs(T_e_nom=80.0)
+    for uses, expected in (("averaged", 0.9), ("instantaneous", 1.3)):
+        est = NetTorqueEstimator(NetTorqueParams(observer_uses=uses), DRIVELINE, DT_S,
+                                 l_hat=1.3, l_avg=0.9, n_periods=5)
+        assert est.step(inp) == expected
+        assert est.est_eng_torque_nm == pytest.approx(expected * 80.0)
+    inp.eng_torque_nom_nm = math.nan
+    assert est.step(inp) == 1.3
+    assert math.isnan(est.est_eng_torque_nm)
+
+
+def test_restored_values_are_projected_onto_bounds():
+    p = NetTorqueParams()
+    est = NetTorqueEstimator(p, DRIVELINE, DT_S, l_hat=9.0, l_avg=math.nan, n_periods=-4)
+    assert est.l_hat == p.l_max
+    assert est.l_avg == 1.0
+    assert est.n_periods == 0
+    assert NetTorqueEstimator(p, DRIVELINE, DT_S, l_hat=0.01).l_hat == p.l_min
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"mu": 0.0}, {"mu": 2.0}, {"L1_mm": 5.0, "L2_mm": 5.0}, {"l_min": 1.5, "l_max": 1.2},
+    {"p2_gear_hold_min_s": 8.0, "p2_gear_hold_max_s": 2.0}, {"period": "period3"},
+    {"observer_uses": "median"},
+])
+def test_inconsistent_params_are_rejected(kwargs):
+    with pytest.raises(ValueError):
+        NetTorqueParams(**kwargs)
+
+
+def test_step_never_raises_on_any_input():
+    est = NetTorqueEstimator(NetTorqueParams(period="both"), DRIVELINE, DT_S)
+    inp = TickInputs()
+    values = (math.nan, math.inf, -math.inf, 0.0, -1.0, 1e300, 15.0, 3.0, 2.5)
+    rng = np.random.default_rng(5)
+    fields = ("eng_speed_rad_s", "eng_torque_nom_nm", "mot_speed_rad_s", "mot_torque_nm",
+              "trans_in_speed_rad_s", "gear", "shift_active", "wheel_speed_rad_s", "piston_pos_mm")
+    for k in range(3000):
+        for f in fields:
+            setattr(inp, f, values[rng.integers(len(values))])
+        inp.measurements_valid = bool(k % 3)
+        inp.t_s = k * DT_S
+        l = est.step(inp)
+        assert math.isfinite(l)
+        assert NetTorqueParams().l_min <= est.l_hat <= NetTorqueParams().l_max
