@@ -56,6 +56,7 @@ def main(ticks: int = 20000) -> None:
     for k in range(2 * CYCLE_TICKS):        # warm-up: caches, first engagements
         controller.step(inputs[k % CYCLE_TICKS])
     durations_us = []
+    adapting = 0
     clock = time.perf_counter_ns
     step = controller.step
     gc.disable()
@@ -63,17 +64,21 @@ def main(ticks: int = 20000) -> None:
         for k in range(ticks):
             inp = inputs[k % CYCLE_TICKS]
             t0 = clock()
-            step(inp)
+            out = step(inp)
             durations_us.append((clock() - t0) / 1000.0)
+            adapting += out.adapt_active
     finally:
         gc.enable()
     durations_us.sort()
     median = statistics.median(durations_us)
     p99 = durations_us[int(0.99 * (len(durations_us) - 1))]
     engagements = controller.detector.count
-    print(f"clutchd core tick, {ticks} ticks ({engagements} engagements detected):")
-    print(f"  median {median:6.1f} us   goal <= {GOAL_MEDIAN_US:.0f} us   {'ok' if median <= GOAL_MEDIAN_US else 'MISSED'}")
-    print(f"  p99    {p99:6.1f} us   goal <= {GOAL_P99_US:.0f} us   {'ok' if p99 <= GOAL_P99_US else 'MISSED'}")
+    print(f"clutchd core tick, {ticks} ticks ({engagements} engagements detected, "
+          f"adaptation active on {100.0 * adapting / ticks:.0f} % of ticks):")
+    verdict = "ok" if median <= GOAL_MEDIAN_US else "MISSED"
+    print(f"  median {median:6.1f} us   goal <= {GOAL_MEDIAN_US:.0f} us   {verdict}")
+    verdict = "ok" if p99 <= GOAL_P99_US else "MISSED"
+    print(f"  p99    {p99:6.1f} us   goal <= {GOAL_P99_US:.0f} us   {verdict}")
     print(f"  max    {durations_us[-1]:6.1f} us")
 
 

@@ -262,7 +262,7 @@ control:
       mu_nm2: 2500.0
       phi_min_nm: 15.0
       eps_max_nm: 20.0
-      coupling_max: 0.8
+      coupling_max: 0.6
     rls:
       r_nm2: 4.0
       q_alpha_per_s: 2.0e-05
@@ -316,8 +316,8 @@ control:
     rate_bar_s: 5.0
   netorque:
     period: period1
-    L1_mm: 0.5
-    L2_mm: 5.0
+    L1_mm: 5.6
+    L2_mm: 7.1
     period1_max_s: 3.0
     p2_torque_min_nm: 20.0
     p2_wheel_speed_min_rad_s: 5.0

@@ -54,7 +54,11 @@ def _load_timerfd():
 
 
 class MonotonicClock:
-    """Wall time on CLOCK_MONOTONIC (same base as ``time.monotonic``), woken by a timerfd."""
+    """Wall time on CLOCK_MONOTONIC (same base as ``time.monotonic``), woken by a timerfd.
+
+    Several tasks may sleep at once: the wake-ups wait in a heap and the timerfd
+    is armed for the earliest.
+    """
 
     def __init__(self, use_timerfd: bool = True):
         self._libc = _load_timerfd() if use_timerfd else None
@@ -63,7 +67,8 @@ class MonotonicClock:
             fd = self._libc.timerfd_create(CLOCK_MONOTONIC, TFD_NONBLOCK | TFD_CLOEXEC)
             self._fd = fd if fd >= 0 else -1
         self._spec = _Itimerspec()
-        self._waiter: asyncio.Future | None = None
+        self._waiters: list[tuple[float, int, asyncio.Future]] = []
+        self._seq = 0
         self._loop: asyncio.AbstractEventLoop | None = None
 
     @property
@@ -73,13 +78,24 @@ class MonotonicClock:
     def now(self) -> float:
         return time.monotonic()
 
+    def _arm(self, t_s: float) -> bool:
+        sec = int(t_s)
+        self._spec.it_value.tv_sec = sec
+        self._spec.it_value.tv_nsec = int((t_s - sec) * 1e9)
+        return self._libc.timerfd_settime(self._fd, TFD_TIMER_ABSTIME, ctypes.byref(self._spec), None) == 0
+
     def _on_expiry(self) -> None:
         try:
             os.read(self._fd, 8)
         except BlockingIOError:
-            return
-        if self._waiter is not None and not self._waiter.done():
-            self._waiter.set_result(None)
+            pass
+        now = time.monotonic()
+        while self._waiters and self._waiters[0][0] <= now:
+            fut = heapq.heappop(self._waiters)[2]
+            if not fut.done():
+                fut.set_result(None)
+        if self._waiters:
+            self._arm(self._waiters[0][0])
 
     async def sleep_until(self, t_s: float) -> None:
         loop = asyncio.get_running_loop()
@@ -89,24 +105,22 @@ class MonotonicClock:
                 await asyncio.sleep(delay)
             return
         if self._loop is not loop:
-            if self._loop is not None:
+            if self._loop is not None and not self._loop.is_closed():
                 self._loop.remove_reader(self._fd)
             loop.add_reader(self._fd, self._on_expiry)
             self._loop = loop
+            self._waiters.clear()
         if t_s <= time.monotonic():
             return
-        sec = int(t_s)
-        self._spec.it_value.tv_sec = sec
-        self._spec.it_value.tv_nsec = int((t_s - sec) * 1e9)
-        self._waiter = loop.create_future()
-        if self._libc.timerfd_settime(self._fd, TFD_TIMER_ABSTIME, ctypes.byref(self._spec), None) != 0:
-            self._waiter = None
+        fut = loop.create_future()
+        self._seq += 1
+        heapq.heappush(self._waiters, (t_s, self._seq, fut))
+        if self._waiters[0][2] is fut and not self._arm(t_s):
+            self._waiters.remove((t_s, self._seq, fut))
+            heapq.heapify(self._waiters)
             await asyncio.sleep(max(0.0, t_s - time.monotonic()))
             return
-        try:
-            await self._waiter
-        finally:
-            self._waiter = None
+        await fut
 
     def close(self) -> None:
         if self._fd >= 0:

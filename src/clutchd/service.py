@@ -25,21 +25,19 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
 
 from clutchd import persist
-from clutchd.bus.packer import OutputPacker
-from clutchd.bus.parser import InputParser
-from clutchd.bus.transport import Receiver, Sender
+from clutchd.bus.dbcmap import Plan
+from clutchd.bus.transport import Receiver, Transmitter
 from clutchd.clock import Clock
 from clutchd.config import Config
-from clutchd.core.controller import Controller
-from clutchd.core.gate import OutputGate
 from clutchd.core.learned import LearnedState
-from clutchd.core.types import CTRL_FALLBACK, TickInputs
+from clutchd.pipeline import Pipeline
+from clutchd.core.types import CTRL_FALLBACK
 from clutchd.loopstats import LoopStats
 from clutchd.sdnotify import SdNotify
 
@@ -75,16 +73,15 @@ def load_learned(cfg: Config, path: Path | None) -> tuple[LearnedState | None, s
 
 @dataclass
 class ServiceCounters:
-    send_failed: int = 0
+    error_frames: int = 0
     saves: int = 0
     save_failed: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
 
 
 class Service:
     """One clutchd instance on one bus and one clock."""
 
-    def __init__(self, cfg: Config, plan, bus: can.BusABC, clock: Clock,
+    def __init__(self, cfg: Config, plan: Plan, bus: can.BusABC, clock: Clock,
                  state_path: Path | None = None, learned: LearnedState | None = None,
                  notify: SdNotify | None = None, rx_mode: str | None = None):
         self.cfg = cfg
@@ -92,13 +89,13 @@ class Service:
         self.clock = clock
         self.state_path = state_path
         self.dt_s = cfg.loop.period_s
-        self.parser = InputParser(plan, cfg.validity)
-        self.packer = OutputPacker(plan)
-        self.controller = Controller(cfg.control, self.dt_s, learned)
-        self.gate = OutputGate(cfg.control.gate, self.dt_s)
-        self.receiver = Receiver(bus, self._on_frame, mode=rx_mode or cfg.loop.rx_mode)
-        self.sender = Sender(bus, plan)
-        self.inputs = TickInputs()
+        self.pipeline = Pipeline(plan, cfg.validity, cfg.control, self.dt_s, learned)
+        self.parser = self.pipeline.parser
+        self.controller = self.pipeline.controller
+        self.inputs = self.pipeline.inputs
+        self.receiver = Receiver(bus, self._on_frame, mode=rx_mode or cfg.loop.rx_mode,
+                                 clock=clock.now, on_error=self._on_rx_error)
+        self.sender = Transmitter(bus, plan.tx_keys, clock=clock.now)
         self.stats = LoopStats(cfg.loop.lateness_window)
         self.counters = ServiceCounters()
         self.notify = notify or SdNotify("")
@@ -111,27 +108,29 @@ class Service:
         self._next_watchdog_s = 0.0
         self._watchdog_interval_s = self.notify.watchdog_usec() / 2e6
         self.tick_hooks: list = []
+        self._send_fail_streak = 0
+        self._late_streak = 0
 
     # -- receive path: only updates the latest-value store -------------------------------
-    def _on_frame(self, arbitration_id: int, data: bytes) -> None:
-        self.parser.update(self.clock.now(), arbitration_id, data)
+    def _on_frame(self, t_s: float, arbitration_id: int, data: bytes, is_error_frame: bool) -> None:
+        if is_error_frame:
+            self.counters.error_frames += 1
+            return
+        self.pipeline.update(t_s, arbitration_id, data)
+
+    def _on_rx_error(self, exc: BaseException) -> None:
+        log.error("CAN receive failed: %s: %s", type(exc).__name__, exc)
 
     # -- one tick ---------------------------------------------------------------------------
     def tick(self, t_s: float, k: int) -> None:
-        # 1. sample
-        self.receiver.poll()
-        self.parser.snapshot(t_s, self.inputs)
-        self.inputs.t_s = t_s
-        # 2. control  3. gate
-        out = self.gate.apply(self.controller.step(self.inputs))
+        # 1. sample  2. control  3. gate
+        if self.receiver.mode == "poll":
+            self.receiver.drain()
+        out = self.pipeline.step(t_s)
         # 4. publish
-        frames = self.packer.pack_fast(out)
+        sent_all = self._send(self.pipeline.packer.pack_fast(out))
         if k % self.cfg.loop.ccu3_every == 0:
-            frames = frames + self.packer.pack_slow(out)
-        sent_all = True
-        for arbitration_id, data in frames:
-            if not self.sender.send(arbitration_id, data):
-                sent_all = False
+            sent_all &= self._send(self.pipeline.packer.pack_slow(out))
         self.last_outputs = out
         for hook in self.tick_hooks:
             hook(t_s, self.inputs, out)
@@ -139,9 +138,19 @@ class Service:
             self.ready = True
             self.notify.notify("READY=1")
 
+    def _send(self, frames: list[tuple[int, bytes]]) -> bool:
+        ok = True
+        for arbitration_id, data in frames:
+            if self.sender.send(arbitration_id, data):
+                self._send_fail_streak = 0
+            else:
+                ok = False
+                self._send_fail_streak += 1
+        return ok
+
     def healthy(self) -> bool:
         """Feed the watchdog only when ticks are on time and frames go out."""
-        return self.ready and self.sender.consecutive_failures == 0 and self._late_streak == 0
+        return self.ready and self._send_fail_streak == 0 and self._late_streak == 0
 
     def status_line(self) -> str:
         s = self.stats.summary()
@@ -150,7 +159,7 @@ class Service:
                 f"late_max={s['max_ms']:.2f}ms mode={mode} "
                 f"inputs={'valid' if self.inputs.measurements_valid else 'INVALID'} "
                 f"request={'valid' if self.inputs.request_valid else 'LOST'} "
-                f"send_failed={self.sender.failed} rx_errors={self.receiver.errors}")
+                f"send_failed={self.sender.send_errors} rx_errors={self.receiver.recv_errors}")
 
     # -- persistence ------------------------------------------------------------------------
     def _save_in_background(self) -> None:
@@ -241,6 +250,7 @@ class Service:
             except (RuntimeError, ValueError):
                 pass  # not the main thread (tests): the caller stops us with request_stop()
         self.receiver.start(loop)
+        self._next_status_s = self.clock.now()
         try:
             await self.main_loop()
         finally:

@@ -7,7 +7,7 @@ import uuid
 import can
 import pytest
 
-from bus_helpers import CLUTCHD_DBC, Ecu
+from ecu_helpers import CLUTCHD_DBC, Ecu
 from clutchd.bus.codec import load_database
 from clutchd.bus.dbcmap import MappingConfig, compile_plan
 

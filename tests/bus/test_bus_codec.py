@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus_helpers import CLUTCHD_DBC, REPO, TOYOTA_DBCS
+from ecu_helpers import CLUTCHD_DBC, REPO, TOYOTA_DBCS
 from clutchd.bus.codec import BitField, FrameCodec, load_database
 
 FIELD_LIKE_DBC = REPO / "tests" / "bus" / "data" / "field_like.dbc"

@@ -10,7 +10,7 @@ import cantools
 import pytest
 
 from clutchd.bus.codec import FrameCodec
-from bus_helpers import CLUTCHD_DBC
+from ecu_helpers import CLUTCHD_DBC
 
 # bus.md, transcribed: frame -> (ID, sender node, period ms, {signal: (unit, min, max, resolution)})
 # unit None = dimensionless (no unit in the DBC).

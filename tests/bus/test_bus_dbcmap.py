@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from bus_helpers import CLUTCHD_DBC, REAL_DATA, REPO, TOYOTA_DBCS
+from ecu_helpers import CLUTCHD_DBC, REAL_DATA, REPO, TOYOTA_DBCS
 from clutchd.bus.codec import load_database
 from clutchd.bus.dbcmap import (
     INPUTS,

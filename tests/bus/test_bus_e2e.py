@@ -6,7 +6,7 @@ import cantools
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bus_helpers import CLUTCHD_DBC, reference_crc8_j1850
+from ecu_helpers import CLUTCHD_DBC, reference_crc8_j1850
 from clutchd.bus.e2e import (
     E2E_COUNTER_JUMP,
     E2E_COUNTER_REPEAT,

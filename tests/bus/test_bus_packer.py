@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from bus_helpers import reference_crc8_j1850
+from ecu_helpers import reference_crc8_j1850
 from clutchd.bus.dbcmap import InputMap, InputsMapping, MappingConfig, compile_plan
 from clutchd.bus.packer import OutputPacker
 from clutchd.bus.parser import InputParser

@@ -9,7 +9,7 @@ import struct
 import can
 import pytest
 
-from bus_helpers import CLUTCHD_DBC, REPO, Ecu
+from ecu_helpers import CLUTCHD_DBC, REPO, Ecu
 from clutchd.bus.codec import load_database
 from clutchd.bus.dbcmap import FrameConfig, InputMap, InputsMapping, MappingConfig, compile_plan
 from clutchd.bus.parser import InputParser, ValidityParams

@@ -9,8 +9,9 @@ truth cannot agree by construction. The rig is
     T_e: an idle-speed PI controller acting continuously; T_e and w_e are sampled
          at the tick like an engine ECU's reports
 
-``run_engagements`` drives the core's observer, detector and adapters with it, adding
-white noise to the torque estimate the adapters see.
+``run_engagements`` drives the core's observer, detector and adapters with it (open
+loop, prescribed pressure ramps); ``run_controller`` closes the loop through the whole
+``Controller`` (its p_t drives the rig).
 """
 
 from __future__ import annotations
@@ -20,9 +21,11 @@ import random
 from collections import deque
 from dataclasses import dataclass
 
+from clutchd.core.controller import Controller
 from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
 from clutchd.core.slip import SlipDetector, SlipParams
 from clutchd.core.tptm import MonotoneMap, TptmAdaptation, TptmParams
+from clutchd.core.types import MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs
 
 DT_S = 0.01
 J_E_KGM2 = 0.18
@@ -124,6 +127,7 @@ class EngagementResult:
     rls: tuple[float, float]
     truth: tuple[float, float]
     rls_worst_error: tuple[float, float]  # max |alpha err|, |beta err| over the engagement's ticks
+    rls_p: tuple[float, float, float]     # P11, P12, P22 at the end of the engagement
 
 
 SPEED_LSB_RAD_S = 0.25 * 2.0 * math.pi / 60.0   # EMS_1.EngSpeed resolution (bus.md): 0.25 rpm
@@ -169,5 +173,46 @@ def run_engagements(pipeline: Pipeline, truths: list[tuple[float, float]], profi
             rig.advance(p_t, alpha, beta)
             p_applied = p_t
         results.append(EngagementResult((ad.independent.alpha, ad.independent.beta), (ad.rls.alpha, ad.rls.beta),
-                                        (alpha, beta), (worst_a, worst_b)))
+                                        (alpha, beta), (worst_a, worst_b), (ad.rls.p11, ad.rls.p12, ad.rls.p22)))
     return results
+
+
+def request_profile(peak_nm: float, ramp_s: float, hold_s: float) -> list[tuple[int, float]]:
+    """Hybrid controller requests: (mode, torque) per tick; slip ramp to peak, hold, then open."""
+    n_ramp = round(ramp_s / DT_S)
+    ticks = [(MODE_REQ_SLIP, peak_nm * (k + 1) / n_ramp) for k in range(n_ramp)]
+    ticks += [(MODE_REQ_SLIP, peak_nm)] * round(hold_s / DT_S)
+    return ticks + [(MODE_REQ_OPEN, 0.0)] * (OPEN_TICKS + 20)
+
+
+@dataclass
+class ClosedLoopRecord:
+    requested_nm: float       # at the end of the hold
+    achieved_nm: float        # true clutch torque at the end of the hold
+    alpha_beta: tuple[float, float]
+
+
+def run_controller(controller: Controller, truth: tuple[float, float], requests: list[tuple[int, float]],
+                   n_engagements: int, seed: int, torque_noise_nm: float = 0.0,
+                   rig: EngineClutchRig | None = None) -> list[ClosedLoopRecord]:
+    """The whole controller in closed loop with the rig: its p_t drives the clutch."""
+    rng = random.Random(seed)
+    rig = rig or EngineClutchRig()
+    inp = TickInputs()
+    inp.measurements_valid = inp.request_valid = True
+    inp.mot_speed_rad_s = rig.w_m
+    records = []
+    hold_end = max(k for k, (mode, _) in enumerate(requests) if mode == MODE_REQ_SLIP)
+    for _ in range(n_engagements):
+        for k, (mode, torque) in enumerate(requests):
+            t_e, w_e = rig.sample()
+            inp.eng_torque_nom_nm = t_e + rng.gauss(0.0, torque_noise_nm)
+            inp.eng_speed_rad_s = round(w_e / SPEED_LSB_RAD_S) * SPEED_LSB_RAD_S
+            inp.clutch_mode_req = mode
+            inp.clutch_torque_req_nm = torque
+            out = controller.step(inp)
+            rig.advance(out.target_pressure_bar, *truth)
+            inp.t_s += DT_S
+            if k == hold_end:
+                records.append(ClosedLoopRecord(torque, rig.t_c, (out.slope_gain, out.parallel_shift_bar)))
+    return records

@@ -68,13 +68,13 @@ class Controller:
 
     def __init__(self, params: ControllerParams, dt_s: float, learned: LearnedState | None = None) -> None:
         require(dt_s > 0.0, f"dt_s must be > 0, got {dt_s}")
+        self._config_key = config_key(params)
         state = learned if learned is not None else LearnedState.nominal(params)
         problem = state.problem(params)
-        require(problem is None and state.config_key == config_key(params),
+        require(problem is None and state.config_key == self._config_key,
                 f"learned state does not fit this configuration: {problem or 'config_key mismatch'}")
         self.params = params
         self.dt_s = dt_s
-        self._config_key = config_key(params)
         self.netorque = NetTorqueEstimator(params.netorque, params.driveline, dt_s,
                                            state.l_hat, state.l_avg, state.n_periods)
         self.observer = ClutchTorqueObserver(params.observer, params.driveline.J_e_kgm2, dt_s)
@@ -153,7 +153,7 @@ class Controller:
         out.est_clutch_torque_nm = self.observer.t_ec_hat_nm
         out.est_eng_torque_nm = self._est_eng_torque
         out.slip_engaged = detector.engaged
-        out.adapt_active = adaptation.active and not frozen
+        out.adapt_active = adaptation.active
         out.engagement_count = detector.count % ENGAGEMENT_COUNT_WRAP
         out.slope_gain = adaptation.alpha
         out.parallel_shift_bar = adaptation.beta

@@ -75,8 +75,6 @@ class Feedforward:
                  "_up", "_down", "_fallback_step")
 
     def __init__(self, params: FeedforwardParams, fallback: FallbackParams, fn: MonotoneMap, dt_s: float) -> None:
-        require(params.p_min_bar <= fallback.pressure_bar <= params.p_max_bar,
-                "fallback pressure_bar must lie in [feedforward p_min_bar, p_max_bar]")
         self.params = params
         self.fallback = fallback
         self.fn = fn

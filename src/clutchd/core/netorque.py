@@ -147,8 +147,8 @@ class NetTorqueParams:
 
     period: Literal["period1", "period2", "both"] = param(
         "period1", doc="application period(s) used: N21, N22 or both")
-    L1_mm: float = param(0.5, 0.0, 100.0, "mm", "period 1 (N21): lower piston position bound")
-    L2_mm: float = param(5.0, 0.0, 100.0, "mm", "period 1 (N21): upper piston position bound")
+    L1_mm: float = param(5.6, 0.0, 100.0, "mm", "period 1 (N21): lower piston position bound")
+    L2_mm: float = param(7.1, 0.0, 100.0, "mm", "period 1 (N21): upper piston position bound")
     period1_max_s: float = param(3.0, 0.05, 60.0, "s", "a longer period 1 is discarded")
     p2_torque_min_nm: float = param(20.0, None, None, "Nm", "period 2 (N22): a, T_e > a")
     p2_wheel_speed_min_rad_s: float = param(5.0, 0.0, None, "rad/s", "period 2 (N22): b, w_w > b")

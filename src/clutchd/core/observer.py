@@ -120,7 +120,7 @@ class ClutchTorqueObserver:
     """
 
     __slots__ = ("params", "dt_s", "coeffs", "w_e_hat_rad_s", "t_ec_hat_nm", "settled",
-                 "_gap_s", "_since_start_s", "_initialised", "_offset")
+                 "_gap_ticks", "_since_start_ticks", "_reinit_ticks", "_settle_ticks", "_initialised", "_offset")
 
     def __init__(self, params: ObserverParams, j_e_kgm2: float, dt_s: float) -> None:
         self.params = params
@@ -130,8 +130,10 @@ class ClutchTorqueObserver:
         self.w_e_hat_rad_s = 0.0
         self.t_ec_hat_nm = 0.0
         self.settled = False
-        self._gap_s = 0.0
-        self._since_start_s = 0.0
+        self._reinit_ticks = round(params.reinit_after_s / dt_s)
+        self._settle_ticks = round(params.settle_s / dt_s)
+        self._gap_ticks = 0
+        self._since_start_ticks = 0
         self._initialised = False
 
     def step(self, t_e_nm: float, w_e_rad_s: float, valid: bool) -> float:
@@ -139,27 +141,27 @@ class ClutchTorqueObserver:
         p = self.params
         # abs() of NaN compares False, so one test rejects NaN, inf and implausible values
         if not (valid and abs(w_e_rad_s) <= p.speed_abs_max_rad_s and abs(t_e_nm) <= p.torque_abs_max_nm):
-            self._gap_s += self.dt_s
+            self._gap_ticks += 1
             self.settled = False
             return self.t_ec_hat_nm
-        restart = not self._initialised or self._gap_s > p.reinit_after_s
+        restart = not self._initialised or self._gap_ticks > self._reinit_ticks
         if restart:
             # restart from the quasi-static value: T_ec = T_e - J_e dw_e with dw_e unknown -> 0
             self.t_ec_hat_nm = t_e_nm
-            self._since_start_s = 0.0
+            self._since_start_ticks = 0
             self._initialised = True
-        if restart or self._gap_s > 0.0:
+        if restart or self._gap_ticks:
             # W9 steady state: w_e_hat = w_e + (d/l) T_ec_hat, so the restart adds no transient
             self.w_e_hat_rad_s = w_e_rad_s + self._offset * self.t_ec_hat_nm
-            self._gap_s = 0.0
+            self._gap_ticks = 0
         c = self.coeffs
         w_hat = self.w_e_hat_rad_s
         t_hat = self.t_ec_hat_nm
         # x_{k+1} = Ad x_k + Bd [T_e, w_e]   (W8-W9, exact ZOH)
         self.w_e_hat_rad_s = c.a11 * w_hat + c.a12 * t_hat + c.b11 * t_e_nm + c.b12 * w_e_rad_s
         self.t_ec_hat_nm = c.a21 * w_hat + c.a22 * t_hat + c.b21 * t_e_nm + c.b22 * w_e_rad_s
-        self._since_start_s += self.dt_s
-        self.settled = self._since_start_s >= p.settle_s
+        self._since_start_ticks += 1
+        self.settled = self._since_start_ticks >= self._settle_ticks
         return self.t_ec_hat_nm
 
 

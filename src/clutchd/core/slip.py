@@ -13,11 +13,11 @@ engagement into many). A change of slip direction always starts a new one.
 
 The clutch torque acts in the direction of slip, so T_ec_hat is signed by
 sign(w_e - w_m) before W16 and before it reaches the adapters (departure:
-W16 compares the signed estimate, which rejects every engagement with the
-motor faster than the engine).
+W16 as printed compares T_ec_hat itself, which rejects every engagement with
+the motor faster than the engine, where T_ec_hat < 0).
 
 Data for the adapters (``data_ok``): inside an engagement, on every tick where
-W14, W15 and the settled estimate hold. Departure: W16 is not applied per
+W14, W15, the settled estimate and the engagement's slip direction hold. Departure: W16 is not applied per
 sample. Applied per sample, it selects samples by their own noise (near c4
 only those with positive noise pass), which biases the TPTM towards more
 torque at low pressure; the adapters select samples on their noise-free model
@@ -39,7 +39,8 @@ class SlipParams:
     c2_bar: float = param(9.0, 0.0, 100.0, "bar", "W14: data only while p_t < c2")
     c3_rad_s: float = param(10.0, 0.0, 1000.0, "rad/s", "W15: data only while c3 < |w_e - w_m|")
     c4_nm: float = param(5.0, 0.0, 1000.0, "Nm", "W16: data only while c4 < transmitted T_ec_hat")
-    hold_off_s: float = param(0.2, 0.0, 10.0, "s", "a gap in the conditions shorter than this does not end an engagement")
+    hold_off_s: float = param(0.2, 0.0, 10.0, "s",
+                              "a gap in the conditions shorter than this does not end an engagement")
 
     def __post_init__(self) -> None:
         require(self.c1_bar < self.c2_bar, f"c1_bar ({self.c1_bar}) must be < c2_bar ({self.c2_bar})")
@@ -50,9 +51,10 @@ class SlipDetector:
 
     After ``step``: ``data_ok`` (use this tick's data), ``engaged``, the one-tick
     events ``started`` / ``ended`` (both can be True on a direction change:
-    the old engagement ended, a new one started), ``direction`` (+1 engine
-    faster than motor, -1 otherwise; of the current or last engagement) and ``torque_nm`` = direction * T_ec_hat,
-    the transmitted torque magnitude the adapters use.
+    the old engagement ended, a new one started), ``direction`` of the current
+    or last engagement (+1 engine faster than motor, -1 otherwise) and
+    ``torque_nm`` = sign(w_e - w_m) * T_ec_hat, the transmitted torque the
+    adapters use.
     """
 
     __slots__ = ("params", "_hold_off_ticks", "count", "engaged", "data_ok", "started", "ended",
@@ -95,7 +97,7 @@ class SlipDetector:
             if self._gap_ticks > self._hold_off_ticks:
                 ended = True
                 self.engaged = False
-        ok = usable and self.engaged
+        ok = usable and self.engaged and direction == self.direction
         self.data_ok = ok
         self.started = started
         self.ended = ended

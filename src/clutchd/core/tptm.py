@@ -24,7 +24,7 @@ with T_ec_hat. The nonlinearity f_n sits between A and F, as in the plant
 Two adapters run side by side on the same data; ``TptmParams.method`` selects
 which one the feedforward uses (the other is telemetry / a comparison).
 
-Independent (3b, W25-W36), with departures (each for a reason below):
+Independent (3b, W25-W36), with departures and why:
   * Band samples (W25) are selected on the *model* torque alpha_hat phi, not on
     the noisy T_ec_hat: a threshold on a noisy value keeps samples by their
     noise (a bias at both band edges).
@@ -42,8 +42,9 @@ Independent (3b, W25-W36), with departures (each for a reason below):
   * The 1/(1 - c): alpha_hat was fitted under the old beta_hat, so it moves
     with beta: d(ln alpha_hat)/d(beta) = rho, the alpha law's weighted mean of
     phi'/phi. Solving both to first order removes the loop gain
-    c = kappa rho v/alpha_hat between the two laws (kappa: share of its error
-    the alpha law removed during the engagement). Without it W28 iterates that
+    c = kappa rho u between the two laws (kappa = 1 - exp(-gamma dt sum w),
+    the share of its error the alpha law removed during the engagement;
+    u stands for v/alpha_hat, equal at the solution and noise-free). Without it W28 iterates that
     loop once per engagement and, under W27's averaging, converges slowly.
     c -> 1 means no torque above the band (alpha and beta not separable):
     c is capped at ``coupling_max``. alpha_hat then takes the consistent step
@@ -52,8 +53,9 @@ Independent (3b, W25-W36), with departures (each for a reason below):
     tracking a drifting clutch; capped, it becomes an exponential average.
   * W32 prints d(alpha)/dt = -gamma eps without the regressor; clutchd uses the
     normalized gradient gamma eps phi / (1 + phi^2/mu) (method.md) on samples
-    with phi > ``phi_min_nm`` (W29), eps clipped at ``eps_max_nm``
-    (outliers), alpha projected onto its bounds.
+    with phi > ``phi_min_nm`` (W29), alpha projected onto its bounds.
+  * eps is clipped at ``eps_max_nm`` in both laws (the band means use
+    alpha_hat phi - eps for T_ec_hat): one torque spike must not move beta.
 
 RLS (3a, W17-W24), departures: the innovation (T_ec_hat - g) that W24 as
 printed omits; process noise Q (random walk per data sample, since the clutch
@@ -145,13 +147,16 @@ class IndependentParams:
 
     band_lo_nm: float = param(8.0, 0.0, 1000.0, "Nm", "c5 of W25: band samples need c5 < alpha_hat phi")
     band_hi_nm: float = param(40.0, 0.0, 1000.0, "Nm", "c6 of W25: band samples need alpha_hat phi < c6")
-    min_band_samples: int = param(3, 1, 100000, "ticks", "an engagement with fewer band samples does not update lambda (W27)")
-    lambda_avg_max_n: int = param(2, 0, 100000, "engagements", "cap of m in W27: 1/(m+1) is the weight of the newest engagement")
+    min_band_samples: int = param(3, 1, 100000, "ticks",
+                                  "an engagement with fewer band samples does not update lambda (W27)")
+    lambda_avg_max_n: int = param(2, 0, 100000, "engagements",
+                                  "cap of m in W27: 1/(m+1) is the weight of the newest engagement")
     gamma: float = param(0.002, 0.0, 100.0, "1/(Nm^2 s)", "W32 gradient gain (with regressor, normalized)")
     mu_nm2: float = param(2500.0, 1e-6, 1e9, "Nm^2", "normalization of W32: gamma eps phi / (1 + phi^2/mu)")
     phi_min_nm: float = param(15.0, 0.0, 1000.0, "Nm", "W29: alpha adapts only where the regressor phi exceeds this")
-    eps_max_nm: float = param(20.0, 0.1, 1000.0, "Nm", "W31's eps is clipped to +-this (outliers)")
-    coupling_max: float = param(0.8, 0.0, 0.95, "-", "cap of the alpha-beta loop gain c removed at the end of an engagement")
+    eps_max_nm: float = param(20.0, 0.1, 1000.0, "Nm", "W31's eps is clipped to +-this in both laws (outliers)")
+    coupling_max: float = param(0.6, 0.0, 0.95, "-",
+                                "cap of the alpha-beta loop gain c removed at the end of an engagement")
 
     def __post_init__(self) -> None:
         require(self.band_lo_nm < self.band_hi_nm,
@@ -195,7 +200,8 @@ class TptmParams:
     alpha_max: float = param(2.0, 0.01, 10.0, "-", "upper bound of alpha")
     beta_min_bar: float = param(-1.0, -10.0, 10.0, "bar", "lower bound of beta")
     beta_max_bar: float = param(1.0, -10.0, 10.0, "bar", "upper bound of beta")
-    actuator_delay_s: float = param(0.02, 0.0, 1.0, "s", "alignment: dead time from p_t to the piston pressure")
+    actuator_delay_s: float = param(0.02, 0.0, 1.0, "s",
+                                    "alignment: dead time from p_t to the piston pressure (rounded to whole ticks)")
     actuator_lag_s: float = param(0.06, 0.0, 5.0, "s", "alignment: first-order lag from p_t to the piston pressure")
     independent: IndependentParams = IndependentParams()
     rls: RlsParams = RlsParams()
@@ -240,7 +246,7 @@ class IndependentAdapter:
     """Independent estimation of beta (moving averages W26-W28) and alpha (gradient W29-W32)."""
 
     __slots__ = ("fn", "lambda_n", "dt_s", "_p", "alpha_min", "alpha_max", "beta_min", "beta_max",
-                 "_f_value", "_f_slope", "phi_nm", "slope_nm_bar", "eps_nm", "alpha", "beta", "lambda_bar",
+                 "_f_value", "_f_slope", "phi_nm", "phi_slope_nm_per_bar", "eps_nm", "alpha", "beta", "lambda_bar",
                  "delta_bar", "n_delta", "m_lambda", "_n", "_u_bar", "_v_bar", "_w_sum", "_rho_bar")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
@@ -255,7 +261,7 @@ class IndependentAdapter:
         self._f_value = ObserverFilter(coeffs)
         self._f_slope = ObserverFilter(coeffs)
         self.phi_nm = 0.0
-        self.slope_nm_bar = 0.0
+        self.phi_slope_nm_per_bar = 0.0
         self.eps_nm = 0.0
         self.alpha = alpha
         self.beta = beta
@@ -279,30 +285,32 @@ class IndependentAdapter:
         phi = self._f_value.step(fn.value(z))
         slope = self._f_slope.step(fn.derivative(z))
         self.phi_nm = phi
-        self.slope_nm_bar = slope
+        self.phi_slope_nm_per_bar = slope
         if not data_ok:
             return False
         p = self._p
         updated = False
         alpha = self.alpha
-        if phi > p.phi_min_nm:
-            # W30-W31: eps = alpha_hat f_n(p_t - beta_hat) - T_ec_hat, clipped
-            eps = min(max(alpha * phi - torque_nm, -p.eps_max_nm), p.eps_max_nm)
-            self.eps_nm = eps
-            # W32 corrected: d(alpha_hat) = -gamma dt eps phi / (1 + phi^2/mu), projected on the bounds
-            weight = phi * phi / (1.0 + phi * phi / p.mu_nm2)
-            alpha -= p.gamma * self.dt_s * eps * weight / phi
-            self.alpha = alpha = min(max(alpha, self.alpha_min), self.alpha_max)
-            # rho = weighted mean of F[f_n'] / phi, with the gradient's own weights
-            self._w_sum += weight
-            self._rho_bar += weight / self._w_sum * (slope / phi - self._rho_bar)
-            updated = True
-        if p.band_lo_nm < alpha * phi < p.band_hi_nm and slope > 0.0:
+        model_nm = alpha * phi
+        # W30-W31: eps = alpha_hat f_n(p_t - beta_hat) - T_ec_hat, clipped (outliers) for both laws
+        eps = min(max(model_nm - torque_nm, -p.eps_max_nm), p.eps_max_nm)
+        self.eps_nm = eps
+        if p.band_lo_nm < model_nm < p.band_hi_nm and slope > 0.0:
             # W25 on the model torque (noise-free), W26 running means in pressure units
             n = self._n
             self._u_bar = n / (n + 1) * self._u_bar + phi / slope / (n + 1)
-            self._v_bar = n / (n + 1) * self._v_bar + torque_nm / slope / (n + 1)
+            # (model_nm - eps is T_ec_hat with its outliers clipped)
+            self._v_bar = n / (n + 1) * self._v_bar + (model_nm - eps) / slope / (n + 1)
             self._n = n + 1
+            updated = True
+        if phi > p.phi_min_nm:
+            # W32 corrected: d(alpha_hat) = -gamma dt eps phi / (1 + phi^2/mu), projected on the bounds
+            weight = phi * phi / (1.0 + phi * phi / p.mu_nm2)
+            alpha -= p.gamma * self.dt_s * eps * weight / phi
+            self.alpha = min(max(alpha, self.alpha_min), self.alpha_max)
+            # rho = weighted mean of F[f_n'] / phi, with the gradient's own weights
+            self._w_sum += weight
+            self._rho_bar += weight / self._w_sum * (slope / phi - self._rho_bar)
             updated = True
         return updated
 
@@ -315,7 +323,8 @@ class IndependentAdapter:
             # share of its initial error the alpha law removed in this engagement: 1 - exp(-sum gamma dt w)
             kappa = 1.0 - math.exp(-p.gamma * self.dt_s * self._w_sum)
             # loop gain between the alpha law and W28, capped (c -> 1: alpha and beta not separable)
-            c = min(max(kappa * self._rho_bar * self._v_bar / alpha, 0.0), p.coupling_max)
+            # (u for v/alpha_hat: equal at the solution, and noise-free, so 1/(1 - c) adds no noise bias)
+            c = min(max(kappa * self._rho_bar * self._u_bar, 0.0), p.coupling_max)
             # W26 result: the x-intercept this engagement sees, d_beta = g / (1 - c)
             delta = self.lambda_n + self.beta + g / (1.0 - c)
             m = min(self.m_lambda, p.lambda_avg_max_n)
@@ -341,14 +350,13 @@ class IndependentAdapter:
 class RlsAdapter:
     """Extended RLS on x = [alpha, beta] (W17-W24) with Joseph form, Q, P bounds and projection."""
 
-    __slots__ = ("fn", "dt_s", "_p", "alpha_min", "alpha_max", "beta_min", "beta_max",
+    __slots__ = ("fn", "_p", "alpha_min", "alpha_max", "beta_min", "beta_max",
                  "_f_value", "_f_slope", "_q1", "_q2", "alpha", "beta", "p11", "p12", "p22",
                  "innovation_nm", "s_nm2", "k_alpha", "k_beta")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
                  x: tuple[float, float], p: tuple[tuple[float, float], tuple[float, float]]) -> None:
         self.fn = fn
-        self.dt_s = dt_s
         self._p = params.rls
         self.alpha_min, self.alpha_max = params.alpha_min, params.alpha_max
         self.beta_min, self.beta_max = params.beta_min_bar, params.beta_max_bar

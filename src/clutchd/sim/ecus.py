@@ -42,7 +42,8 @@ from collections.abc import Sequence
 from importlib import resources
 
 from clutchd.bus.codec import FrameCodec, load_database
-from clutchd.bus.e2e import E2E_CRC_ERROR, E2E_COUNTER_JUMP, E2E_COUNTER_REPEAT, NO_COUNTER, Protection
+from clutchd.bus.e2e import (COUNTER_MODULO, E2E_COUNTER_JUMP, E2E_COUNTER_REPEAT, E2E_CRC_ERROR, NO_COUNTER,
+                             Protection)
 from clutchd.sim.driveline import Tcu
 from clutchd.sim.engine import RPM_PER_RAD_S, EngineEcu
 from clutchd.sim.hcu import DriveHcu, HcuCommands, IdleSlipHcu
@@ -83,7 +84,7 @@ class TxFrame:
         data = self.codec.encode(clamped)
         if self.protection is not None:
             data = self.protection.protect(data, self.counter)
-        self.counter = (self.counter + 1) % 16
+        self.counter = (self.counter + 1) % COUNTER_MODULO
         return data
 
 

@@ -113,7 +113,7 @@ class EngineEcu:
     """The EMS's 10 ms task: engine state machine, speed/torque control, torque report."""
 
     __slots__ = ("engine", "p", "state", "mode", "speed_setpoint_rad_s", "setpoint_rad_s",
-                 "torque_request_nm", "feedforward_nm", "integrator_nm", "last_nominal_torque_nm",
+                 "torque_request_nm", "feedforward_nm", "integrator_nm", "last_nominal_torque_nm", "speed_rad_s",
                  "_phase_rel", "_phase_abs", "_friction")
 
     def __init__(self, engine: EngineParams, params: EngineEcuParams, rng: random.Random,
@@ -129,6 +129,7 @@ class EngineEcu:
         self.feedforward_nm = 0.0
         self.integrator_nm = 0.0
         self.last_nominal_torque_nm = 0.0
+        self.speed_rad_s = idle if running else 0.0   # w_e at the last task
         self._phase_rel = rng.uniform(0.0, 2.0 * math.pi)
         self._phase_abs = rng.uniform(0.0, 2.0 * math.pi)
         self._friction = engine.friction_coefficients()
@@ -150,9 +151,11 @@ class EngineEcu:
         self.integrator_nm = 0.0
 
     def request_speed(self, setpoint_rad_s: float, feedforward_nm: float = 0.0) -> None:
-        """Speed control to ``setpoint`` (never below idle) with a load feedforward."""
-        if self.state != ENGINE_OFF:
+        """Speed control to ``setpoint`` (never below idle) with a load feedforward; entering
+        speed control the slewed setpoint starts from the present speed (bumpless)."""
+        if self.state != ENGINE_OFF and self.mode != EMS_SPEED:
             self.mode = EMS_SPEED
+            self.setpoint_rad_s = self.speed_rad_s
         self.speed_setpoint_rad_s = max(setpoint_rad_s, self.idle_speed_rad_s)
         self.feedforward_nm = feedforward_nm
 
@@ -168,6 +171,7 @@ class EngineEcu:
     def task(self, dt_s: float, w_e: float) -> tuple[float, float]:
         """One ECU period: returns (T_ind_req, T_hsg) for the plant."""
         e = self.engine
+        self.speed_rad_s = w_e
         if self.state == ENGINE_OFF:
             return 0.0, 0.0
         if self.state == ENGINE_CRANKING:
@@ -190,9 +194,11 @@ class EngineEcu:
             governor = self._pi(dt_s, err, err > 0.0 or self.integrator_nm > 0.0)
             net = self.torque_request_nm + max(governor, 0.0)
         net = min(net, e.max_net_torque_nm)
+        # T_ind_req = T_e_req + T_f(w_e), no negative indicated torque (fuel cut)
         return max(net + friction, 0.0), 0.0
 
     def _pi(self, dt_s: float, err_rad_s: float, integrate: bool) -> float:
+        """T = k_p e + k_i integral(e) dt, integrator clamped (anti-windup)."""
         p = self.p
         if integrate:
             lim = p.integrator_limit_nm

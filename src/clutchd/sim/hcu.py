@@ -73,13 +73,11 @@ class EngagementBlock:
                 "engagement block: ramp_up_s + hold_s + ramp_down_s must be shorter than interval_s")
 
 
-def _one_block() -> dict[str, EngagementBlock]:
-    return {"main": EngagementBlock()}
-
-
 @dataclass(frozen=True)
 class IdleSlipParams:
-    blocks: dict[str, EngagementBlock] = field(default_factory=_one_block)
+    # no default entries: a scenario's blocks are its own (the config loader merges tables
+    # of sections into their defaults, which would add engagements nobody wrote)
+    blocks: dict[str, EngagementBlock] = field(default_factory=dict)
     brake_torque_nm: float = param(3000.0, 0.0, 1e5, "Nm", "brakes hold the vehicle")
     engine_load_feedforward: float = param(1.0, 0.0, 2.0, "",
                                            "share of the clutch torque request the EMS is told as load")
@@ -130,17 +128,6 @@ class Segment:
     mode: Literal["ev", "hev"] = "ev"
 
 
-def _default_cycle() -> dict[str, Segment]:
-    return {
-        "stop": Segment(6.0, 0.0, "ev"),
-        "ev_launch": Segment(12.0, 30.0, "ev"),
-        "hev_accel": Segment(15.0, 65.0, "hev"),
-        "ev_cruise": Segment(10.0, 55.0, "ev"),
-        "hev_accel2": Segment(8.0, 70.0, "hev"),
-        "ev_coast_stop": Segment(12.0, 0.0, "ev"),
-    }
-
-
 @dataclass(frozen=True)
 class DriveParams:
     """Driver, energy management and transition sequencing of the drive scenario.
@@ -149,7 +136,8 @@ class DriveParams:
     ~1 s, slip engagement 0.5-1 s, torque handover ~1 s).
     """
 
-    cycle: dict[str, Segment] = field(default_factory=_default_cycle)   # repeated until the scenario ends
+    # repeated until the scenario ends; no default entries (see IdleSlipParams.blocks)
+    cycle: dict[str, Segment] = field(default_factory=dict)
     accel_mps2: float = param(1.2, 0.1, 5.0, "m/s^2", "speed profile acceleration limit")
     decel_mps2: float = param(1.5, 0.1, 8.0, "m/s^2", "speed profile deceleration limit")
     speed_kp_n_s_m: float = param(1500.0, 0.0, 1e5, "N s/m", "driver: force per speed error")
@@ -157,6 +145,8 @@ class DriveParams:
     speed_integrator_n: float = param(1500.0, 0.0, 1e5, "N")
     regen_limit_nm: float = param(80.0, 0.0, 1000.0, "Nm", "motor braking torque limit")
     standstill_brake_nm: float = param(2000.0, 0.0, 1e5, "Nm")
+    standstill_m_s: float = param(0.3, 0.0, 5.0, "m/s", "below it with a zero target the brakes hold")
+    started_rpm: float = param(720.0, 100.0, 3000.0, "rpm", "engine start complete above this speed")
     min_hev_motor_rpm: float = param(1100.0, 0.0, 8000.0, "rpm", "EV->HEV waits for this motor speed")
     sync_slip_rpm: float = param(150.0, 0.0, 2000.0, "rpm", "engine speed above the motor before engaging")
     sync_timeout_s: float = param(2.0, 0.1, 30.0, "s")
@@ -169,13 +159,11 @@ class DriveParams:
     lock_confirm_s: float = param(0.2, 0.0, 10.0, "s")
     handover_s: float = param(1.0, 0.05, 10.0, "s", "engine <-> motor torque ramp")
     charge_torque_nm: float = param(15.0, 0.0, 200.0, "Nm", "HEV: engine above demand, motor charges")
+    engine_rate_nm_s: float = param(150.0, 1.0, 1e4, "Nm/s", "HEV: engine torque request slew rate")
     max_engine_request_nm: float = param(180.0, 0.0, 2000.0, "Nm")
     release_margin_nm: float = param(20.0, 0.0, 500.0, "Nm", "hand-back: clutch request above engine torque")
-    stop_delay_s: float = param(0.5, 0.0, 30.0, "s", "engine idles this long after the clutch opened")
+    stop_delay_s: float = param(0.5, 0.0, 30.0, "s", "engine stopped this long after the clutch release request")
     shift_torque_factor: float = param(0.3, 0.0, 1.0, "", "input torque while ShiftActive")
-
-    def __post_init__(self) -> None:
-        require(len(self.cycle) >= 1, "drive.cycle needs at least one segment")
 
     @property
     def cycle_s(self) -> float:
@@ -202,8 +190,10 @@ class DriveHcu:
         self.engine_request_nm = 0.0
         self.handover_from_nm = 0.0
         self.clutch_request_nm = 0.0
+        self.lock_wait_s = 0.0
         self.transitions_to_hev = 0
         self.transitions_to_ev = 0
+        self.aborted_transitions = 0
         self._aero = plant.aero_nm_s2
         self._rolling_nm = plant.rolling_nm
         self._grade_nm = plant.grade_torque_nm
@@ -227,7 +217,7 @@ class DriveHcu:
         step_up, step_down = p.accel_mps2 * dt_s, p.decel_mps2 * dt_s
         a_ref = max(-p.decel_mps2, min(p.accel_mps2, dv / dt_s))
         self.v_ref_m_s += max(-step_down, min(step_up, dv))
-        if self.v_ref_m_s <= 0.0 and v_m_s < 0.3:
+        if self.v_ref_m_s <= 0.0 and v_m_s < p.standstill_m_s:
             self.integrator_n = 0.0
             return 0.0, True
         err = self.v_ref_m_s - v_m_s
@@ -262,7 +252,7 @@ class DriveHcu:
                 ems.request_start()
                 self._enter(START)
         elif s == START:
-            if ems.state == ENGINE_RUNNING and w_e >= 0.9 * ems.idle_speed_rad_s:
+            if ems.state == ENGINE_RUNNING and w_e * RPM_PER_RAD_S >= p.started_rpm:
                 self._enter(SYNC)
         elif s == SYNC:
             target = w_m + p.sync_slip_rpm / RPM_PER_RAD_S
@@ -277,13 +267,19 @@ class DriveHcu:
             motor = t_in - clutch_nm
             if abs(w_e - w_m) * RPM_PER_RAD_S < p.lock_slip_rpm or self.state_s > p.slip_timeout_s:
                 self.clutch_request_nm = clutch_nm
+                self.lock_wait_s = 0.0
                 self._enter(LOCKING)
         elif s == LOCKING:
             clutch_nm, mode = self.clutch_request_nm, MODE_LOCK
             ems.request_torque(clutch_nm)
             motor = t_in - reported
             if abs(w_e - w_m) * RPM_PER_RAD_S >= p.lock_slip_rpm:
+                self.lock_wait_s += dt_s
                 self.state_s = 0.0
+                if self.lock_wait_s > p.slip_timeout_s:
+                    # the clutch does not lock (clutchd in fallback, say): abort, back to EV
+                    self.aborted_transitions += 1
+                    self._enter(OPENING)
             elif self.state_s >= p.lock_confirm_s:
                 self.handover_from_nm = clutch_nm
                 self.transitions_to_hev += 1
@@ -297,12 +293,16 @@ class DriveHcu:
             if share >= 1.0:
                 self._enter(HEV)
         elif s == HEV:
-            self.engine_request_nm = self._engine_goal(t_in)
-            ems.request_torque(self.engine_request_nm)
-            clutch_nm, mode, motor = self.engine_request_nm, MODE_LOCK, t_in - reported
             if seg.mode == "ev" and not tcu.shift_active:
+                # hand back from the engine torque of the last period (next period ramps it down)
                 self.handover_from_nm = self.engine_request_nm
                 self._enter(HANDBACK)
+            else:
+                step = p.engine_rate_nm_s * dt_s
+                goal = self._engine_goal(t_in)
+                self.engine_request_nm += max(-step, min(step, goal - self.engine_request_nm))
+            ems.request_torque(self.engine_request_nm)
+            clutch_nm, mode, motor = self.engine_request_nm, MODE_LOCK, t_in - reported
         elif s == HANDBACK:
             share = min(self.state_s / p.handover_s, 1.0)
             self.engine_request_nm = self.handover_from_nm * (1.0 - share)
@@ -310,10 +310,10 @@ class DriveHcu:
             clutch_nm, mode = self.engine_request_nm + p.release_margin_nm, MODE_SLIP
             motor = t_in - reported
             if share >= 1.0:
-                ems.request_speed(ems.idle_speed_rad_s)
                 self.transitions_to_ev += 1
                 self._enter(OPENING)
         elif s == OPENING:
+            ems.request_torque(0.0)
             if self.state_s >= p.stop_delay_s:
                 ems.request_stop()
                 self._enter(EV)

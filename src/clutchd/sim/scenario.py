@@ -58,6 +58,9 @@ class Scenario:
         if self.kind == "idle-slip":
             require(ini.engine_running and ini.vehicle_speed_kph == 0.0,
                     "idle-slip: plant.initial must have the engine running and the vehicle stopped")
+        else:
+            require(len(self.drive.cycle) >= 1, "drive: drive.cycle needs at least one segment")
+            require(not ini.engine_running, "drive: the cycle starts in EV, plant.initial.engine_running false")
         require(self.plant.dt_s <= 0.1 * self.restbus.period_s,
                 "plant.dt_s must be at most a tenth of restbus.period_s")
 

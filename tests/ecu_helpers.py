@@ -8,9 +8,10 @@ import pathlib
 import can
 import cantools
 
-REPO = pathlib.Path(__file__).resolve().parents[2]
+REPO = pathlib.Path(__file__).resolve().parents[1]
 CLUTCHD_DBC = REPO / "dbc" / "clutchd.dbc"
-REAL_DATA = pathlib.Path("/work/shared/data/real")
+# shared/ lies beside the repository (read-only; absent on some machines: tests skip)
+REAL_DATA = REPO.parent / "shared" / "data" / "real"
 TOYOTA_DBCS = [REAL_DATA / n for n in ("_toyota_2017.dbc", "_toyota_adas_standard.dbc",
                                        "toyota_new_mc_pt.dbc")]
 

@@ -1,0 +1,113 @@
+"""TPTM adaptation (W17-W36) on synthetic engagements from the truth T = alpha f(p - beta).
+
+The truth (clutch_synth.py) is generated with its own code: true map, actuator dead
+time + lag, engine inertia under an idle controller; the core's observer then sees
+only the sampled engine torque (with 2 Nm noise) and the quantized engine speed.
+"""
+
+import math
+
+import pytest
+from clutch_synth import PROFILE_A, PROFILE_B, Pipeline, ramp_profile, run_engagements
+
+from clutchd.core.slip import SlipParams
+from clutchd.core.tptm import RlsParams, TptmParams
+
+TPTM = TptmParams()
+TORQUE_NOISE_NM = 2.0
+CASES = [(0.8, -0.3), (1.0, 0.0), (1.25, 0.25)]
+
+
+def errors(estimate: tuple[float, float], truth: tuple[float, float]) -> tuple[float, float]:
+    """(relative alpha error, absolute beta error in bar)."""
+    return abs(estimate[0] / truth[0] - 1.0), abs(estimate[1] - truth[1])
+
+
+@pytest.mark.parametrize("profile_name", ["A", "B"])
+@pytest.mark.parametrize("truth", CASES)
+def test_both_methods_converge_within_10_engagements(truth, profile_name):
+    profile = PROFILE_A if profile_name == "A" else PROFILE_B
+    results = run_engagements(Pipeline.build(TPTM), [truth] * 10, [profile] * 10, seed=11,
+                              torque_noise_nm=TORQUE_NOISE_NM)
+    last = results[-1]
+    for method in ("independent", "rls"):
+        alpha_err, beta_err = errors(getattr(last, method), truth)
+        assert alpha_err <= 0.02, (method, getattr(last, method))
+        assert beta_err <= 0.03, (method, getattr(last, method))
+
+
+def test_both_methods_track_a_linear_drift_over_60_engagements():
+    """Heating: friction up, touch point down; alpha 0.9 -> 1.2, beta +0.2 -> -0.2 bar, alternating ramps."""
+    n = 60
+    truths = [(0.9 + 0.3 * k / (n - 1), 0.2 - 0.4 * k / (n - 1)) for k in range(n)]
+    profiles = [PROFILE_A if k % 2 else PROFILE_B for k in range(n)]
+    results = run_engagements(Pipeline.build(TPTM), truths, profiles, seed=5, torque_noise_nm=TORQUE_NOISE_NM)
+    for k, result in enumerate(results[9:], start=10):
+        for method in ("independent", "rls"):
+            alpha_err, beta_err = errors(getattr(result, method), result.truth)
+            assert alpha_err <= 0.04, (k, method, getattr(result, method), result.truth)
+            assert beta_err <= 0.05, (k, method, getattr(result, method), result.truth)
+
+
+def test_independent_method_does_not_depend_on_the_ramp_profile():
+    """Same clutch, engagements that cover different pressures: the same alpha and beta."""
+    truth = (1.1, -0.15)
+    found = {}
+    for name, profile in (("A", PROFILE_A), ("B", PROFILE_B)):
+        results = run_engagements(Pipeline.build(TPTM), [truth] * 10, [profile] * 10, seed=3,
+                                  torque_noise_nm=TORQUE_NOISE_NM)
+        found[name] = results[-1].independent
+        alpha_err, beta_err = errors(found[name], truth)
+        assert alpha_err <= 0.02 and beta_err <= 0.03, (name, found[name])
+    assert abs(found["A"][0] / found["B"][0] - 1.0) <= 0.02
+    assert abs(found["A"][1] - found["B"][1]) <= 0.02
+
+
+def test_fast_rls_does_not_diverge_over_1000_engagements_with_noise_and_outliers():
+    """5 Nm white noise on T_ec_hat and 1 % outliers of +-60 Nm, short engagements.
+
+    Stated bound: from the 6th engagement on, at every tick, |alpha_hat - alpha| <= 0.1 and
+    |beta_hat - beta| <= 0.15 bar; P stays within its bounds and positive definite.
+    """
+    rls = RlsParams(r_nm2=25.0, q_alpha_per_s=8e-5, q_beta_bar2_per_s=3.2e-4)   # tuned fast, R = noise^2
+    params = TptmParams(rls=rls)
+    short = ramp_profile(0.8, 3.0, 0.3, 0.1)[:-40] + [0.0] * 25
+    truth = (1.15, -0.2)
+    n = 1000
+    results = run_engagements(Pipeline.build(params), [truth] * n, [short] * n, seed=2, estimate_noise_nm=5.0,
+                              outlier_prob=0.01, outlier_nm=60.0)
+    alpha_err, beta_err = errors(results[4].rls, truth)
+    assert alpha_err <= 0.05 and beta_err <= 0.06, results[4].rls     # converged within 5 engagements
+    for k, result in enumerate(results[5:], start=6):
+        assert result.rls_worst_error[0] <= 0.1 and result.rls_worst_error[1] <= 0.15, (k, result)
+        p11, p12, p22 = result.rls_p
+        assert rls.p_alpha_min <= p11 <= rls.p_alpha_max and rls.p_beta_min_bar2 <= p22 <= rls.p_beta_max_bar2
+        assert p11 * p22 - p12 * p12 > 0.0
+
+
+@pytest.mark.parametrize("truth", [(2.2, 1.1), (0.45, -1.1)])
+def test_estimates_never_leave_their_bounds(truth):
+    """A clutch beyond the configured bounds: the estimates stop at the bounds."""
+    results = run_engagements(Pipeline.build(TPTM), [truth] * 15, [PROFILE_B] * 15, seed=1,
+                              torque_noise_nm=TORQUE_NOISE_NM)
+    for result in results:
+        for alpha, beta in (result.independent, result.rls):
+            assert TPTM.alpha_min <= alpha <= TPTM.alpha_max
+            assert TPTM.beta_min_bar <= beta <= TPTM.beta_max_bar
+    alpha_bound = TPTM.alpha_max if truth[0] > 1.0 else TPTM.alpha_min
+    assert results[-1].independent[0] == pytest.approx(alpha_bound, abs=0.01)
+
+
+def test_no_data_no_change():
+    """Engagements without slip give no data: the estimates stay nominal."""
+    pipeline = Pipeline.build(TPTM, slip=SlipParams(c3_rad_s=1000.0))     # the slip never exceeds c3
+    results = run_engagements(pipeline, [(0.8, -0.3)] * 3, [PROFILE_A] * 3, seed=0, torque_noise_nm=2.0)
+    assert results[-1].independent == (1.0, 0.0) and results[-1].rls == (1.0, 0.0)
+    assert pipeline.detector.count == 0
+
+
+def test_innovation_is_kept_for_inspection():
+    pipeline = Pipeline.build(TPTM)
+    run_engagements(pipeline, [(1.2, 0.1)], [PROFILE_A], seed=0, torque_noise_nm=2.0)
+    rls = pipeline.adaptation.rls
+    assert math.isfinite(rls.innovation_nm) and rls.s_nm2 > TPTM.rls.r_nm2

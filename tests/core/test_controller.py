@@ -1,0 +1,141 @@
+"""Controller.step: the tick in order, validity handling, closed-loop behaviour, no non-finite output."""
+
+import math
+
+import pytest
+from clutch_synth import DT_S, IDLE_RAD_S, EngineClutchRig, request_profile, run_controller, true_shape_nm
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from clutchd.core.controller import Controller, ControllerParams
+from clutchd.core.tptm import TptmParams
+from clutchd.core.types import (CTRL_FALLBACK, CTRL_LOCKED, CTRL_OPEN, CTRL_TORQUE, INPUT_SIGNAL_NAMES,
+                                MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, OUTPUT_SIGNAL_NAMES, TickInputs)
+
+PARAMS = ControllerParams()
+
+
+def engaged_inputs(torque_req: float = 40.0) -> TickInputs:
+    inp = TickInputs(eng_speed_rad_s=IDLE_RAD_S, mot_speed_rad_s=0.0, eng_torque_nom_nm=torque_req,
+                     clutch_torque_req_nm=torque_req, clutch_mode_req=MODE_REQ_SLIP)
+    inp.measurements_valid = inp.request_valid = True
+    return inp
+
+
+@pytest.mark.parametrize("method", ["independent", "rls"])
+def test_closed_loop_torque_tracking_improves_to_within_2_percent(method):
+    """Clutch 20 % stronger, touch point 0.2 bar earlier than nominal: the feedforward learns it."""
+    controller = Controller(ControllerParams(tptm=TptmParams(method=method)), DT_S)
+    truth = (1.2, -0.2)
+    # with the nominal maps this clutch would give 29 % too much torque
+    p_nominal = controller.feedforward.fn.inverse(60.0)
+    assert truth[0] * true_shape_nm(p_nominal - truth[1]) > 1.25 * 60.0
+    records = run_controller(controller, truth, request_profile(60.0, 0.8, 0.4), 12, seed=4, torque_noise_nm=2.0)
+    for record in records[9:]:
+        assert abs(record.achieved_nm / record.requested_nm - 1.0) <= 0.02, record
+    assert controller.detector.count == 12
+    assert controller.learned_state().problem(controller.params) is None
+
+
+def test_step_returns_the_same_outputs_object():
+    controller = Controller(PARAMS, DT_S)
+    out = controller.step(engaged_inputs())
+    assert controller.step(engaged_inputs()) is out
+
+
+def test_invalid_request_ramps_to_fallback_at_the_configured_rate():
+    controller = Controller(PARAMS, DT_S)
+    inp = engaged_inputs(142.0)                # 5 bar nominal
+    inp.measurements_valid = False             # no adaptation: the nominal map applies
+    for _ in range(100):
+        controller.step(inp)
+    assert controller.out.target_pressure_bar == pytest.approx(5.0, abs=0.05)
+    inp.request_valid = False
+    pressures = [controller.step(inp).target_pressure_bar for _ in range(150)]
+    assert controller.out.ctrl_mode == CTRL_FALLBACK
+    steps = [a - b for a, b in zip(pressures, pressures[1:])]
+    assert max(steps) == pytest.approx(PARAMS.fallback.rate_bar_s * DT_S)
+    assert pressures[-1] == PARAMS.fallback.pressure_bar
+
+
+@pytest.mark.parametrize("mode, torque", [(math.nan, 40.0), (7.0, 40.0), (MODE_REQ_SLIP, math.nan),
+                                          (MODE_REQ_SLIP, 1e6)])
+def test_unusable_request_is_treated_as_invalid(mode, torque):
+    controller = Controller(PARAMS, DT_S)
+    inp = engaged_inputs()
+    inp.clutch_mode_req, inp.clutch_torque_req_nm = mode, torque
+    assert controller.step(inp).ctrl_mode == CTRL_FALLBACK
+
+
+def test_modes_follow_the_request():
+    controller = Controller(PARAMS, DT_S)
+    inp = engaged_inputs()
+    assert controller.step(inp).ctrl_mode == CTRL_TORQUE
+    inp.clutch_mode_req = MODE_REQ_LOCK
+    for _ in range(100):
+        controller.step(inp)
+    assert controller.out.ctrl_mode == CTRL_LOCKED
+    assert controller.out.target_pressure_bar == PARAMS.feedforward.p_lock_bar
+    inp.clutch_mode_req = MODE_REQ_OPEN
+    for _ in range(100):
+        controller.step(inp)
+    assert controller.out.ctrl_mode == CTRL_OPEN and controller.out.target_pressure_bar == 0.0
+    assert controller.out.target_current_ma == 0.0
+
+
+def test_invalid_measurements_freeze_estimation_but_not_the_feedforward():
+    controller = Controller(PARAMS, DT_S)
+    rig = EngineClutchRig()
+    run_controller(controller, (1.2, -0.2), request_profile(60.0, 0.8, 0.4), 3, seed=1, rig=rig)
+    frozen = controller.learned_state()
+    t_hat = controller.out.est_clutch_torque_nm
+    inp = engaged_inputs(80.0)
+    inp.measurements_valid = False
+    for k in range(200):
+        inp.eng_speed_rad_s = IDLE_RAD_S - 0.2 * k       # whatever the sensors say now
+        inp.eng_torque_nom_nm = 300.0
+        out = controller.step(inp)
+        assert out.estimation_frozen and not out.adapt_active
+    assert controller.learned_state() == frozen
+    assert out.est_clutch_torque_nm == t_hat
+    # the feedforward went on, with the learned map
+    assert out.ctrl_mode == CTRL_TORQUE
+    expected = controller.feedforward.fn.inverse(80.0 / out.slope_gain) + out.parallel_shift_bar
+    assert out.target_pressure_bar == pytest.approx(expected)
+
+
+def test_engine_torque_for_the_observer_is_the_compensated_one():
+    controller = Controller(PARAMS, DT_S)
+    out = controller.step(engaged_inputs(50.0))
+    assert out.est_eng_torque_nm == pytest.approx(controller.netorque.torque_constant * 50.0)
+    assert out.torque_constant == controller.netorque.torque_constant
+
+
+ANY_FLOAT = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([math.nan, math.inf, -math.inf, 0.0, -0.0, 1e308, -1e308, 5e-324]),
+    st.floats(-2000.0, 2000.0),
+)
+MODE = st.one_of(st.sampled_from([MODE_REQ_OPEN, MODE_REQ_SLIP, MODE_REQ_LOCK]), ANY_FLOAT)
+TICK = st.fixed_dictionaries({name: MODE if name == "clutch_mode_req" else ANY_FLOAT for name in INPUT_SIGNAL_NAMES})
+TICKS = st.lists(st.tuples(TICK, st.booleans(), st.booleans()), min_size=1, max_size=60)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(TICKS, st.sampled_from(["independent", "rls"]))
+def test_no_nan_or_inf_leaves_step_and_learned_values_stay_in_bounds(ticks, method):
+    params = ControllerParams(tptm=TptmParams(method=method))
+    controller = Controller(params, DT_S)
+    # start mid-engagement so every path (detection, both adapters) is live when garbage arrives
+    run_controller(controller, (1.1, -0.1), request_profile(50.0, 0.6, 0.2)[:70], 1, seed=0)
+    inp = TickInputs()
+    for values, meas_valid, req_valid in ticks:
+        for name, value in values.items():
+            setattr(inp, name, value)
+        inp.measurements_valid, inp.request_valid = meas_valid, req_valid
+        out = controller.step(inp)
+        for name in OUTPUT_SIGNAL_NAMES:
+            value = getattr(out, name)
+            assert math.isfinite(value), (name, value)
+        assert params.gate.p_min_bar <= out.target_pressure_bar <= params.gate.p_max_bar
+    assert controller.learned_state().problem(params) is None

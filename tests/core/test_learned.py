@@ -1,0 +1,92 @@
+"""Learned values (method.md 6): versioned, keyed to the configuration, never out of bounds."""
+
+import json
+import math
+
+import pytest
+
+from clutchd.core.controller import Controller, ControllerParams
+from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
+from clutchd.core.tptm import TptmParams
+
+PARAMS = ControllerParams()
+
+
+def learned_dict(**changes) -> dict:
+    d = LearnedState.nominal(PARAMS).to_dict()
+    d.update(alpha=1.1, beta_bar=-0.1, lambda_bar=0.9, rls_x=[1.05, -0.12], l_hat=1.2, l_avg=1.15,
+             n_periods=7, engagements=33, m_lambda=2, delta_bar=0.93, n_delta=12)
+    d.update(changes)
+    return d
+
+
+def test_nominal_state_is_within_bounds_and_json_round_trips():
+    nominal = LearnedState.nominal(PARAMS)
+    assert nominal.problem(PARAMS) is None
+    assert (nominal.alpha, nominal.beta_bar, nominal.l_hat) == (1.0, 0.0, 1.0)
+    text = json.dumps(nominal.to_dict())
+    state, problem = LearnedState.from_dict(json.loads(text), PARAMS)
+    assert problem is None and state == nominal
+
+
+def test_a_learned_state_round_trips():
+    state, problem = LearnedState.from_dict(json.loads(json.dumps(learned_dict())), PARAMS)
+    assert problem is None
+    assert state.alpha == 1.1 and state.rls_x == (1.05, -0.12) and state.engagements == 33
+    assert state.to_dict() == learned_dict()
+
+
+@pytest.mark.parametrize("d, reason", [
+    ("not a dict", "corrupt"),
+    ([1, 2], "corrupt"),
+    ({k: v for k, v in learned_dict().items() if k != "alpha"}, "alpha"),
+    (learned_dict(version=LEARNED_STATE_VERSION + 1), "version"),
+    (learned_dict(config_key="0123456789abcdef"), "config_key"),
+    (learned_dict(alpha=math.nan), "alpha"),
+    (learned_dict(alpha="1.1"), "alpha"),
+    (learned_dict(alpha=True), "alpha"),
+    (learned_dict(alpha=PARAMS.tptm.alpha_max + 0.01), "alpha"),
+    (learned_dict(beta_bar=PARAMS.tptm.beta_min_bar - 0.01, lambda_bar=1.0 + PARAMS.tptm.beta_min_bar - 0.01),
+     "beta_bar"),
+    (learned_dict(lambda_bar=1.3), "lambda_bar"),
+    (learned_dict(rls_x=[1.0]), "rls_x"),
+    (learned_dict(rls_x=[1.0, 5.0]), "rls beta"),
+    (learned_dict(rls_p=[[0.04, 0.01], [0.0, 0.09]]), "symmetric"),
+    (learned_dict(rls_p=[[0.04, 0.06], [0.06, 0.09]]), "correlation"),
+    (learned_dict(rls_p=[[20.0, 0.0], [0.0, 0.09]]), "rls_p[0][0]"),
+    (learned_dict(rls_p="eye"), "rls_p"),
+    (learned_dict(l_hat=PARAMS.netorque.l_max * 2), "l_hat"),
+    (learned_dict(l_avg=-math.inf), "l_avg"),
+    (learned_dict(engagements=-1), "engagements"),
+    (learned_dict(n_periods=2.5), "n_periods"),
+])
+def test_corrupt_mismatched_or_out_of_bounds_state_gives_nominal_and_a_reason(d, reason):
+    state, problem = LearnedState.from_dict(d, PARAMS)
+    assert state == LearnedState.nominal(PARAMS)
+    assert problem is not None and reason in problem and "\n" not in problem
+
+
+def test_config_key_follows_maps_and_bounds():
+    other_map = ControllerParams(tptm=TptmParams(torque_nm=(0.0, 0.0, 5.0, 10.0, 26.0, 44.0, 63.0, 102.0, 142.0,
+                                                           182.0, 262.0, 342.0)))
+    other_bounds = ControllerParams(tptm=TptmParams(alpha_max=1.8))
+    other_tuning = ControllerParams(tptm=TptmParams(method="rls"))
+    assert config_key(other_map) != config_key(PARAMS)
+    assert config_key(other_bounds) != config_key(PARAMS)
+    assert config_key(other_tuning) == config_key(PARAMS)     # learned values stay valid across tuning
+    state, problem = LearnedState.from_dict(learned_dict(), other_map)
+    assert problem is not None and "config_key" in problem
+
+
+def test_controller_starts_from_a_restored_state_and_snapshots_it():
+    state, _ = LearnedState.from_dict(learned_dict(), PARAMS)
+    controller = Controller(PARAMS, 0.01, state)
+    snapshot = controller.learned_state()
+    assert snapshot == state
+    assert controller.out.slope_gain == 1.1 and controller.out.parallel_shift_bar == -0.1
+
+
+def test_controller_refuses_a_state_that_does_not_fit():
+    state, _ = LearnedState.from_dict(learned_dict(), PARAMS)
+    with pytest.raises(ValueError):
+        Controller(ControllerParams(tptm=TptmParams(alpha_max=1.05)), 0.01, state)
