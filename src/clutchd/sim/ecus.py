@@ -185,6 +185,13 @@ class VirtualVehicle:
         return self.t_s >= self.scenario.duration_s
 
     # -- time line
+    def next_event_s(self) -> float:
+        """When something next happens on the bus side: an ECU task or a queued frame."""
+        t_next = self._events[0][0]
+        if self._pending:
+            t_next = min(t_next, min(p[0] for p in self._pending))
+        return t_next
+
     def step_to(self, t_s: float) -> None:
         """Run every task due at or before ``t_s`` in time order, then integrate to ``t_s``."""
         events, tasks, plant = self._events, self._tasks, self.plant
