@@ -20,6 +20,7 @@ from typing import Callable
 import can
 
 from clutchd import config as config_mod
+from clutchd.bus.loopback import LoopbackBus
 from clutchd.bus.transport import Receiver
 from clutchd.clock import Clock, SimClock
 from clutchd.config import Config
@@ -30,6 +31,7 @@ from clutchd.sim.ecus import VirtualVehicle, Wire
 from clutchd.sim.scenario import Scenario
 
 _channels = itertools.count()
+WAKE_LEAD_S = 1e-6  # batched wake-ups fall this much before clutchd's tick, never after it
 
 
 class CandumpRecorder:
@@ -50,8 +52,21 @@ class CandumpRecorder:
 
 async def run_vehicle(vehicle: VirtualVehicle, bus: can.BusABC, clock: Clock,
                       until_s: float | None = None,
-                      record: Callable[[float, int, bytes], None] | None = None) -> None:
-    """Play the vehicle on ``bus`` until its scenario ends (or ``until_s`` of scenario time)."""
+                      record: Callable[[float, int, bytes], None] | None = None,
+                      wake_period_s: float | None = None) -> None:
+    """Play the vehicle on ``bus`` until its scenario ends (or ``until_s`` of scenario time).
+
+    Without ``wake_period_s`` the vehicle wakes at each of its events (real time on
+    a real bus). With it, it wakes once per period just before clutchd's ticks and
+    sends what fell due since, each frame stamped with its own time: on the
+    simulated clock clutchd then sees exactly the frames that had arrived by each
+    tick, at a fraction of the wake-ups. clutchd's frames are then taken at their
+    send stamps (the bus must preserve timestamps), so the actuator still acts on
+    each command from the instant it was sent.
+    """
+    t0 = clock.now()
+    batch = wake_period_s is not None
+
     def on_rx(t: float, key: int, data: bytes, is_error: bool) -> None:
         if is_error:
             return
@@ -59,15 +74,19 @@ async def run_vehicle(vehicle: VirtualVehicle, bus: can.BusABC, clock: Clock,
             record(t, key, data)
         vehicle.on_frame(t - t0, key, data)
 
-    rx = Receiver(bus, on_rx, mode="poll", clock=clock.now)
+    rx = Receiver(bus, on_rx, mode="poll", clock=None if batch else clock.now)
     msg = can.Message(is_extended_id=False, dlc=8)
-    t0 = clock.now()
     end_s = vehicle.scenario.duration_s if until_s is None else until_s
+    k = 0
     while vehicle.t_s < end_s:
-        await clock.sleep_until(t0 + vehicle.next_event_s())
-        t = clock.now() - t0
+        if batch:
+            k += 1
+            t_wake = k * wake_period_s - WAKE_LEAD_S
+        else:
+            t_wake = vehicle.next_event_s()
+        await clock.sleep_until(t0 + t_wake)
         rx.drain()
-        vehicle.step_to(t)
+        vehicle.step_to(max(t_wake, clock.now() - t0))
         for arbitration_id, data, ts in vehicle.frames_due():
             msg.arbitration_id, msg.data, msg.timestamp = arbitration_id, data, t0 + ts
             try:
@@ -121,8 +140,7 @@ def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedS
     cfg = cfg or config_mod.load()
     plan, _ = config_mod.compile(cfg)
     channel = f"clutchd-hil-{next(_channels)}"
-    kwargs = {"interface": "virtual", "channel": channel, "preserve_timestamps": True}
-    daemon_bus, vehicle_bus = can.Bus(**kwargs), can.Bus(**kwargs)
+    daemon_bus, vehicle_bus = LoopbackBus(channel), LoopbackBus(channel)
     vehicle = VirtualVehicle(scenario, Wire.from_dbc(config_mod.resolve_dbc_paths(cfg)))
     end_s = min(duration_s, scenario.duration_s) if duration_s is not None else scenario.duration_s
     clock = SimClock()
@@ -135,7 +153,7 @@ def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedS
 
     async def vehicle_task() -> None:
         try:
-            await run_vehicle(vehicle, vehicle_bus, clock, end_s, record)
+            await run_vehicle(vehicle, vehicle_bus, clock, end_s, record, cfg.loop.period_s)
         finally:
             service.request_stop()
             clock.unregister()

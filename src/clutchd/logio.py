@@ -37,8 +37,11 @@ ones are restarted after it (the bad line counted), BLF cannot be resynchronised
 from __future__ import annotations
 
 import binascii
+import dataclasses
 import io
+import multiprocessing
 import re
+import signal
 import zlib
 from collections.abc import Callable, Container, Iterator
 from dataclasses import dataclass, field
@@ -60,6 +63,7 @@ SNIFF_BYTES = 1 << 16          # how much of a file is looked at to recognise it
 SNIFF_LINES = 50
 MAX_LINE_BYTES = 4096          # a longer candump "line" is a bad record (binary junk)
 MAX_PROBLEMS = 20              # problems listed per file (all are counted)
+PIPE_BYTES = 1 << 20           # pipe buffer for the prefetching reader (Linux's default maximum)
 MAX_TIMESTAMP_S = 1e11         # |t| beyond this (year 5138) cannot be a log's time: a bad record
 
 # candump's CAN ID flags (linux/can.h), as python-can's CanutilsLogReader reads them
@@ -264,6 +268,82 @@ def read_log(path: str | Path, wanted: Container[int] | None, channel: str | Non
     finally:
         stream.close()
         raw.close()
+
+
+def read_log_prefetched(path: str | Path, wanted: Container[int] | None, channel: str | None,
+                        report: ReadReport, engine: Engine = "auto") -> Iterator[Batch]:
+    """``read_log`` in a child process: one core reads and parses while the caller replays.
+
+    Same batches and report as ``read_log`` (pickled: floats, ints and bytes
+    cross exactly); parsing a candump line costs more than unpickling its frame,
+    so on a long log this takes the reading off the replay's critical path.
+    Closing the iterator early (Ctrl-C) stops the child.
+    """
+    context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
+                                          else "spawn")
+    receiver, sender = context.Pipe(duplex=False)
+    _widen_pipe(sender.fileno())
+    child = context.Process(target=_prefetch_child, args=(sender, path, wanted, channel, engine),
+                            daemon=True)
+    child.start()
+    sender.close()
+    try:
+        while True:
+            try:
+                kind, batch, state = receiver.recv()
+            except EOFError:   # the child died without a word
+                report.ended_early = report.ended_early or "the reading process stopped unexpectedly"
+                return
+            _copy_report(state, report)
+            if kind == "done":
+                return
+            yield batch
+    finally:
+        receiver.close()
+        child.join(timeout=1.0)
+        if child.is_alive():
+            child.terminate()
+            child.join()
+
+
+def _widen_pipe(fd: int) -> None:
+    """Let a whole batch sit in the pipe (Linux: F_SETPIPE_SZ), so that the child is not
+    woken once per 64 KiB while the parent reads; elsewhere the default size works too."""
+    try:
+        import fcntl
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except (ImportError, OSError):
+        pass
+
+
+def _prefetch_child(sender: Any, path: str | Path, wanted: Container[int] | None, channel: str | None,
+                    engine: Engine) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
+    report = ReadReport(str(path))
+    try:
+        for batch in read_log(path, wanted, channel, report, engine):
+            sender.send(("batch", batch, report))
+        sender.send(("done", None, report))
+    except (BrokenPipeError, OSError):
+        pass                                        # the parent stopped reading
+    except Exception as exc:  # noqa: BLE001 - a reader bug must still end the parent's loop
+        report.ended_early = f"the reading process failed: {type(exc).__name__}: {exc}"
+        sender.send(("done", None, report))
+    finally:
+        sender.close()
+
+
+def _copy_report(source: ReadReport, target: ReadReport) -> None:
+    for f in dataclasses.fields(ReadReport):
+        setattr(target, f.name, getattr(source, f.name))
+
+
+def file_size(path: str | Path) -> int:
+    """Size of ``path`` in bytes, 0 if it cannot be read (the reader then reports why)."""
+    try:
+        return Path(path).stat().st_size
+    except OSError:
+        return 0
 
 
 def iter_frames(path: str | Path, wanted: Container[int] | None = None, channel: str | None = None,

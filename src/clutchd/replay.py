@@ -74,6 +74,7 @@ MAX_SPANS = 1000               # invalid spans kept per log (all are counted)
 MAX_LISTED = 20                # gaps / dropped timestamps listed per log
 ROWS_PER_WRITE = 4096
 PROGRESS_INTERVAL_S = 0.1
+PREFETCH_MIN_BYTES = 16 << 20  # below this, starting a reading process costs more than it saves
 _PENDING = -(1 << 62)          # "next tick" while a far-away frame waits for its successor
 APPLIED_OUTPUT = "target_pressure"
 
@@ -539,6 +540,7 @@ class Options:
     plot: bool = False
     engine: logio.Engine = "auto"
     progress: bool = False
+    prefetch_min_bytes: int = PREFETCH_MIN_BYTES    # logs this large are read by a second process
 
 
 @dataclass
@@ -595,7 +597,9 @@ def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState 
     with open(csv_path, "w", newline="", encoding="ascii") as csv:
         replayer = Replayer(cfg, plan, learned, tap, csv, max_gap_s=options.max_gap_s)
         try:
-            for batch in logio.read_log(path, used_keys(plan, tap), options.channel, report, options.engine):
+            read = (logio.read_log_prefetched if logio.file_size(path) >= options.prefetch_min_bytes
+                    else logio.read_log)
+            for batch in read(path, used_keys(plan, tap), options.channel, report, options.engine):
                 replayer.feed(batch)
                 progress.update(report.bytes_read, report.bytes_total, replayer.last_tick_s)
         except KeyboardInterrupt:
