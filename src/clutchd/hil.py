@@ -20,13 +20,12 @@ from typing import Callable
 import can
 
 from clutchd import config as config_mod
-from clutchd.bus.loopback import LoopbackBus
 from clutchd.bus.transport import Receiver
 from clutchd.clock import Clock, SimClock
 from clutchd.config import Config
 from clutchd.core.learned import LearnedState
 from clutchd.core.types import TickInputs, TickOutputs
-from clutchd.service import Service
+from clutchd.service import Service, load_learned
 from clutchd.sim.ecus import VirtualVehicle, Wire
 from clutchd.sim.scenario import Scenario
 
@@ -135,32 +134,58 @@ class ClosedLoopResult:
 def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedState | None = None,
                 state_path: Path | None = None, duration_s: float | None = None,
                 record: Callable[[float, int, bytes], None] | None = None,
-                progress: Callable[[float, float], None] | None = None) -> ClosedLoopResult:
-    """Run ``scenario`` against clutchd in this process, on simulated time, to its end."""
+                progress: Callable[[float, float], None] | None = None,
+                restart_at_s: float | None = None,
+                bus_interface: str = "clutchd_loopback") -> ClosedLoopResult:
+    """Run ``scenario`` against clutchd in this process, on simulated time, to its end.
+
+    ``restart_at_s`` (needs ``state_path``): stop the daemon there as SIGTERM would
+    (it saves its learned values), start a new one from the saved file on the next
+    tick, and let the vehicle carry on: a daemon restart mid-scenario.
+    ``bus_interface``: any in-process python-can interface that keeps timestamps
+    (``virtual`` works too, at about half the speed: ``benchmarks/bench_hil.py``).
+    """
     cfg = cfg or config_mod.load()
     plan, _ = config_mod.compile(cfg)
     channel = f"clutchd-hil-{next(_channels)}"
-    daemon_bus, vehicle_bus = LoopbackBus(channel), LoopbackBus(channel)
+    kwargs = {"interface": bus_interface, "channel": channel, "preserve_timestamps": True}
+    daemon_bus, vehicle_bus = can.Bus(**kwargs), can.Bus(**kwargs)
     vehicle = VirtualVehicle(scenario, Wire.from_dbc(config_mod.resolve_dbc_paths(cfg)))
     end_s = min(duration_s, scenario.duration_s) if duration_s is not None else scenario.duration_s
     clock = SimClock()
-    service = Service(cfg, plan, daemon_bus, clock, state_path=state_path, learned=learned,
-                      rx_mode="poll")
     ticks = TickLog()
-    service.tick_hooks.append(ticks)
-    if progress is not None:
-        service.tick_hooks.append(lambda t, inp, out: progress(t, end_s))
+
+    def new_service(initial: LearnedState | None) -> Service:
+        svc = Service(cfg, plan, daemon_bus, clock, state_path=state_path, learned=initial,
+                      rx_mode="poll")
+        svc.tick_hooks.append(ticks)
+        if progress is not None:
+            svc.tick_hooks.append(lambda t, inp, out: progress(t, end_s))
+        return svc
+
+    services = [new_service(learned)]
+    if restart_at_s is not None:
+        if state_path is None:
+            raise ValueError("restart_at_s needs a state_path to save the learned values to")
+        services[0].tick_hooks.append(lambda t, inp, out: t >= restart_at_s and services[0].request_stop())
 
     async def vehicle_task() -> None:
         try:
             await run_vehicle(vehicle, vehicle_bus, clock, end_s, record, cfg.loop.period_s)
         finally:
-            service.request_stop()
+            services[-1].request_stop()
             clock.unregister()
 
     async def service_task() -> None:
         try:
-            await service.run()
+            await services[0].run()
+            if restart_at_s is not None and vehicle.t_s < end_s:
+                restored, reason = load_learned(cfg, state_path)
+                if reason is not None:
+                    raise RuntimeError(f"restart: {reason}")
+                services.append(new_service(restored))
+                await clock.sleep_until(clock.now() + cfg.loop.period_s)
+                await services[-1].run()
         finally:
             clock.unregister()
 
@@ -175,4 +200,4 @@ def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedS
     finally:
         daemon_bus.shutdown()
         vehicle_bus.shutdown()
-    return ClosedLoopResult(vehicle, ticks, service.controller.learned_state(), service)
+    return ClosedLoopResult(vehicle, ticks, services[-1].controller.learned_state(), services[-1])

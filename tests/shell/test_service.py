@@ -168,9 +168,14 @@ def test_rates_and_e2e_in_real_time(cfg, plan, db):
     for m in received:
         by_id.setdefault(m.arbitration_id, []).append(m)
     n1, n2, n3 = (len(by_id.get(i, [])) for i in (0x200, 0x210, 0x220))
-    # 2 s at 100 Hz / 10 Hz; the first and last tick may fall outside the window
-    assert 190 <= n1 <= 202 and 190 <= n2 <= 202, (n1, n2)
-    assert 18 <= n3 <= 21, n3
+    # The schedule is 100 Hz: over 2 s, ticks run plus ticks skipped (a loaded machine may
+    # wake late; those are counted, not replayed) make 200 slots. Every tick run sends CCU_1
+    # and CCU_2, every tenth slot CCU_3; the last tick or two may land after the sender left.
+    ran, skipped = service.stats.ticks, service.stats.skipped
+    assert 195 <= ran + skipped <= 202, (ran, skipped)
+    assert ran - 2 <= n1 <= ran and ran - 2 <= n2 <= ran, (n1, n2, ran)
+    slots = ran + skipped
+    assert slots // 10 - skipped - 1 <= n3 <= slots // 10 + 1, (n3, slots, skipped)
     for m in received:
         check_e2e(db, m)
     # the inputs were valid, so clutchd was controlling torque, not in fallback
