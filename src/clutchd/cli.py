@@ -9,6 +9,7 @@ import argparse
 import asyncio
 import logging
 import sys
+import time
 from pathlib import Path
 
 import yaml
@@ -112,7 +113,9 @@ def cmd_sim(args) -> int:
         return EXIT_RUNTIME
     vehicle = VirtualVehicle(scenario, Wire.from_dbc(config_mod.resolve_dbc_paths(cfg)))
     clock = MonotonicClock()
-    writer = hil.CandumpRecorder(args.record, str(cfg.can.get("channel", "can0"))) if args.record else None
+    # candump logs carry Unix time; the loop runs on the monotonic clock
+    writer = (hil.CandumpRecorder(args.record, str(cfg.can.get("channel", "can0")),
+                                  time.time() - time.monotonic()) if args.record else None)
     try:
         asyncio.run(hil.run_vehicle(vehicle, bus, clock, args.duration,
                                     writer))

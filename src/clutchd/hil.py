@@ -36,13 +36,15 @@ WAKE_LEAD_S = 1e-6  # batched wake-ups fall this much before clutchd's tick, nev
 class CandumpRecorder:
     """``record`` callback writing a candump ``-l`` log (``(ts) iface ID#DATA``) via python-can."""
 
-    def __init__(self, path: str | Path, channel: str):
+    def __init__(self, path: str | Path, channel: str, time_offset_s: float = 0.0):
+        """``time_offset_s`` is added to each stamp (monotonic -> Unix time for live runs)."""
         self._writer = can.CanutilsLogWriter(str(path), channel=channel)
         self._msg = can.Message(is_extended_id=False)
+        self._offset_s = time_offset_s
 
     def __call__(self, t_s: float, arbitration_id: int, data: bytes) -> None:
         m = self._msg
-        m.timestamp, m.arbitration_id, m.data, m.dlc = t_s, arbitration_id, data, len(data)
+        m.timestamp, m.arbitration_id, m.data, m.dlc = t_s + self._offset_s, arbitration_id, data, len(data)
         self._writer.on_message_received(m)
 
     def close(self) -> None:
