@@ -6,6 +6,9 @@ per hour; ``tests/replay/logsynth.py``), then in the same run:
 
   replay      ``clutchd replay``'s per-log function: read, parse, E2E, control
               core, output gate, applied-pressure tap, CSV        goal >= 300x real time
+              (helpers "auto", then the other choice: reading and CSV formatting
+              in processes beside it, which pay only with a free core; CPU times
+              of both processes are printed, the wall time depends on the load)
   bare loop   python-can's reader + cantools' decode_message of every frame,
               nothing else                                         goal: replay no slower
   readers     python-can's CanutilsLogReader alone, clutchd's candump reader alone
@@ -19,7 +22,8 @@ Run: python benchmarks/bench_replay.py [--minutes 60] [--breakdown-minutes 10]
 from __future__ import annotations
 
 import argparse
-import io
+import os
+import resource
 import sys
 import tempfile
 import time
@@ -46,6 +50,11 @@ def timed(label: str, fn, *args):
     return time.perf_counter() - t0, result
 
 
+def _children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def bare_loop(path: Path) -> int:
     db = cantools.database.load_file(str(DBC))
     n = 0
@@ -65,9 +74,14 @@ def clutchd_reader(path: Path, keys) -> int:
 
 
 class Meter:
-    """Wraps a bound method, accumulating its wall time; ``overhead_s`` is the wrapper's own cost."""
+    """Wraps a bound method, accumulating its wall time.
 
-    overhead_s = 0.0
+    ``inner_s``: per call, the part of the wrapper's own cost inside the measured
+    interval (subtracted from ``total_s``); ``outer_s``: its whole cost per call
+    (what a metered run is slower by), both calibrated on a no-op."""
+
+    inner_s = 0.0
+    outer_s = 0.0
 
     def __init__(self, fn):
         self.fn, self.total_s, self.calls = fn, 0.0, 0
@@ -80,20 +94,24 @@ class Meter:
         return result
 
     def net_s(self) -> float:
-        return self.total_s - self.calls * Meter.overhead_s
+        return self.total_s - self.calls * Meter.inner_s
 
     @classmethod
-    def calibrate(cls, n: int = 200_000) -> None:
-        meter = cls(lambda *a: None)
+    def calibrate(cls, n: int = 300_000) -> None:
+        def noop(*args):
+            return None
+
+        meter = cls(noop)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            noop(1, 2)
+        t1 = time.perf_counter()
         for _ in range(n):
             meter(1, 2)
-        bare = time.perf_counter()
-        f = meter.fn
-        for _ in range(n):
-            f(1, 2)
-        bare = time.perf_counter() - bare
-        cls.overhead_s = (meter.total_s - bare) / n if meter.total_s > bare else 0.0
-        cls.overhead_s = max(cls.overhead_s, 0.0)
+        t2 = time.perf_counter()
+        direct_s = (t1 - t0) / n
+        cls.outer_s = max((t2 - t1) / n - direct_s, 0.0)
+        cls.inner_s = max(meter.total_s / n - direct_s, 0.0)
 
 
 class _Proxy:
@@ -109,41 +127,49 @@ class _Proxy:
 
 
 def breakdown(path: Path, cfg, plan) -> None:
+    """Time per component: net times of the metered calls; replay's own loop is what remains
+    of the run once those and the wrappers' calibrated cost are taken out."""
     tap = replay.applied_pressure_tap(cfg, plan)
     keys = replay.used_keys(plan, tap)
     report = logio.ReadReport(str(path))
     t_read, batches = timed("read", lambda: list(logio.read_log(path, keys, None, report)))
     frames = sum(len(b) for b in batches)
+
+    def run(meter: bool):
+        tap_ = replay.applied_pressure_tap(cfg, plan)
+        sink = replay.CsvSink(os.devnull)          # formatted in this process, to be measured
+        replayer = replay.Replayer(cfg, plan, None, tap_, sink)
+        meters = {}
+        if meter:
+            pipeline = replayer.pipeline
+            meters = {"update": Meter(pipeline.parser.update), "snapshot": Meter(pipeline.parser.snapshot),
+                      "step": Meter(pipeline.controller.step), "gate": Meter(pipeline.gate.apply),
+                      "tap": Meter(tap_.value), "csv": Meter(sink.flush)}
+            pipeline.parser = _Proxy(pipeline.parser, update=meters["update"], snapshot=meters["snapshot"])
+            pipeline.controller = _Proxy(pipeline.controller, step=meters["step"])
+            pipeline.gate = _Proxy(pipeline.gate, apply=meters["gate"])
+            tap_.value = meters["tap"]
+            sink.flush = meters["csv"]
+        t0 = time.perf_counter()
+        for batch in batches:
+            replayer.feed(batch)
+        replayer.finish()
+        sink.close()
+        return time.perf_counter() - t0, replayer.ticks, meters
+
     Meter.calibrate()
-    replayer = replay.Replayer(cfg, plan, None, tap, io.StringIO())
-    pipeline = replayer.pipeline
-    update = Meter(pipeline.parser.update)
-    snapshot = Meter(pipeline.parser.snapshot)
-    step = Meter(pipeline.controller.step)
-    gate = Meter(pipeline.gate.apply)
-    tap_value = Meter(tap.value)
-    tick = Meter(replayer._tick)
-    pipeline.parser = _Proxy(pipeline.parser, update=update, snapshot=snapshot)
-    pipeline.controller = _Proxy(pipeline.controller, step=step)
-    pipeline.gate = _Proxy(pipeline.gate, apply=gate)
-    tap.value = tap_value
-    replayer._tick = tick
-    t0 = time.perf_counter()
-    for batch in batches:
-        replayer.feed(batch)
-    replayer.finish()
-    t_total = time.perf_counter() - t0
-    ticks = replayer.ticks
-    inner = step.net_s() + snapshot.net_s() + gate.net_s() + tap_value.net_s()
+    t_metered, ticks, m = run(True)
+    nets = {k: v.net_s() for k, v in m.items()}
+    wrappers_s = sum(v.calls for v in m.values()) * Meter.outer_s
     rows = [
         ("read + parse the log (logio)", t_read, frames, "frame"),
-        ("parser.update (decode, E2E, bucket)", update.net_s(), frames, "frame"),
-        ("feed loop (timeline, dispatch)", t_total - tick.total_s - update.total_s, frames, "frame"),
-        ("parser.snapshot", snapshot.net_s(), ticks, "tick"),
-        ("controller.step (core)", step.net_s(), ticks, "tick"),
-        ("gate.apply", gate.net_s(), ticks, "tick"),
-        ("applied-pressure tap snapshot", tap_value.net_s(), ticks, "tick"),
-        ("tick rest: CSV row, spans", tick.net_s() - inner - 4 * ticks * Meter.overhead_s, ticks, "tick"),
+        ("parser.update (decode, E2E, bucket)", nets["update"], frames, "frame"),
+        ("parser.snapshot", nets["snapshot"], ticks, "tick"),
+        ("controller.step (core)", nets["step"], ticks, "tick"),
+        ("gate.apply", nets["gate"], ticks, "tick"),
+        ("applied-pressure tap snapshot", nets["tap"], ticks, "tick"),
+        ("CSV formatting (writer process if long)", nets["csv"], ticks, "tick"),
+        ("replay's own loop (timeline, dispatch)", t_metered - wrappers_s - sum(nets.values()), frames, "frame"),
     ]
     seconds_of_log = ticks * cfg.loop.period_s
     print(f"\nbreakdown over {seconds_of_log:.0f} s of log ({frames} frames, {ticks} ticks), "
@@ -152,8 +178,11 @@ def breakdown(path: Path, cfg, plan) -> None:
     for label, seconds, n, unit in rows:
         per_hour = seconds * 3600.0 / seconds_of_log
         total_h += per_hour
-        print(f"  {label:38s} {seconds / n * 1e6:6.2f} us/{unit:5s} {per_hour:6.2f} s/h")
-    print(f"  {'total':38s} {'':15s} {total_h:6.2f} s/h   (goal <= {3600 / GOAL_X_REAL_TIME:.0f} s/h)")
+        print(f"  {label:40s} {seconds / n * 1e6:6.2f} us/{unit:5s} {per_hour:6.2f} s/h")
+    print(f"  {'total':40s} {'':15s} {total_h:6.2f} s/h   (goal <= {3600 / GOAL_X_REAL_TIME:.0f} s/h)")
+    pipeline_s = nets["update"] + nets["snapshot"] + nets["step"] + nets["gate"]
+    print(f"  of which the parser and the core (the Pipeline, not replay's): "
+          f"{pipeline_s * 3600 / seconds_of_log:.2f} s/h")
 
 
 def main() -> None:
@@ -170,22 +199,34 @@ def main() -> None:
         t_gen, lines = timed("generate", synth_log, log, duration_s)
         print(f"generated {lines} frames ({duration_s:.0f} s of log, {log.stat().st_size / 1e6:.0f} MB) "
               f"in {t_gen:.1f} s")
-        options = replay.Options(out_dir=Path(tmp) / "out")
-        t_replay, result = timed("replay", replay.replay_log, log, cfg, plan, None, options, "hour")
-        x = duration_s / t_replay
-        print(f"replay (full core + CSV)   {t_replay:6.2f} s  {x:6.0f}x real time  "
-              f"{lines / t_replay / 1e3:6.0f} kframes/s  (goal >= {GOAL_X_REAL_TIME:.0f}x: "
-              f"{'OK' if x >= GOAL_X_REAL_TIME else 'MISSED'})")
+        for helpers in ("auto", "never", "always"):
+            options = replay.Options(out_dir=Path(tmp) / "out", helpers=helpers)
+            c0, k0 = time.process_time(), _children_cpu_s()
+            t, result = timed("replay", replay.replay_log, log, cfg, plan, None, options, "hour")
+            cpu, kids = time.process_time() - c0, _children_cpu_s() - k0
+            used = result.summary["helper_processes"]
+            if helpers == "auto":
+                t_replay, auto_used, cpu_auto = t, used, cpu
+            elif used == auto_used:
+                continue          # the same as the auto run
+            x = duration_s / t
+            label = f"replay, helpers {helpers} ({'with' if used else 'no'} helper processes)"
+            print(f"{label:48s} {t:6.2f} s  {x:5.0f}x real time  {lines / t / 1e3:5.0f} kframes/s  "
+                  f"CPU: replay {cpu:5.2f} s, helpers {kids:5.2f} s   "
+                  f"(goal >= {GOAL_X_REAL_TIME:.0f}x: {'OK' if x >= GOAL_X_REAL_TIME else 'MISSED'})")
         keys = replay.used_keys(plan, replay.applied_pressure_tap(cfg, plan))
         t_ours, n = timed("ours", clutchd_reader, log, keys)
         print(f"clutchd candump reader     {t_ours:6.2f} s  {t_ours / n * 1e6:5.2f} us/frame")
         if not args.skip_bare:
             t_pc, n = timed("python-can", python_can_reader, log)
             print(f"python-can reader alone    {t_pc:6.2f} s  {t_pc / n * 1e6:5.2f} us/frame")
+            c0 = time.process_time()
             t_bare, n = timed("bare", bare_loop, log)
+            cpu_bare = time.process_time() - c0
             print(f"bare python-can + cantools {t_bare:6.2f} s  {duration_s / t_bare:6.0f}x real time  "
-                  f"(replay {'no slower: OK' if t_replay <= t_bare else 'SLOWER: MISSED'}, "
-                  f"{t_bare / t_replay:.2f}x)")
+                  f"CPU {cpu_bare:5.2f} s  (replay, helpers auto: "
+                  f"{'no slower: OK' if t_replay <= t_bare else 'SLOWER: MISSED'}, {t_bare / t_replay:.2f}x its "
+                  f"speed; CPU of replay's process {cpu_auto / cpu_bare:.2f}x the bare loop's)")
         part = Path(tmp) / "part.log"
         synth_log(part, args.breakdown_minutes * 60.0)
         breakdown(part, cfg, plan)

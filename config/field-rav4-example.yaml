@@ -15,9 +15,8 @@ dbc:
     - ../../shared/data/real/_toyota_2017.dbc
     - ../../shared/data/real/_toyota_adas_standard.dbc
     - ../../shared/data/real/toyota_new_mc_pt.dbc
-    # clutchd's own frames: its outputs (CCU_1..3, as it would send them; replay looks for
-    # CCU_1 in the log for the applied pressure), and mapping.frames keeps clutchd's
-    # default entries (EMS_1 ...), which need their messages in the DBC. No ID collides.
+    # clutchd's own DBC for its outputs (CCU_1..3, as it would send them; replay looks for
+    # CCU_1 in the log for the applied pressure). No ID collides with the Toyota ones.
     - pkg:clutchd.dbc
   strict: false            # _toyota_2017.dbc fails cantools' overlap check (PCS_HUD)
 
@@ -45,7 +44,7 @@ mapping:
     oil_temp:       {signal: ""}
     clutch_torque_req: {signal: ""}   # no request: clutchd's command is its fallback
     clutch_mode_req:   {signal: ""}
-  frames:                  # Toyota's own checksums, not bus.md's E2E; no GenMsgCycleTime in
+  frames:                  # replaces clutchd's table. Toyota's own checksums, not bus.md's E2E; no GenMsgCycleTime in
     ENGINE_RPM:   {e2e: none, timeout_s: 0.25}   # the DBCs: ~10 periods as measured in the log
     GAS_PEDAL:    {e2e: none, timeout_s: 0.32}
     WHEEL_SPEEDS: {e2e: none, timeout_s: 0.12}

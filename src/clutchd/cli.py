@@ -114,11 +114,18 @@ def cmd_sim(args) -> int:
     vehicle = VirtualVehicle(scenario, Wire.from_dbc(config_mod.resolve_dbc_paths(cfg)))
     clock = MonotonicClock()
     # candump logs carry Unix time; the loop runs on the monotonic clock
+    unix_offset_s = time.time() - time.monotonic()
     writer = (hil.CandumpRecorder(args.record, str(cfg.can.get("channel", "can0")),
-                                  time.time() - time.monotonic()) if args.record else None)
+                                  unix_offset_s) if args.record else None)
+    start_s: list[float] = []
+
+    async def play() -> None:
+        # run_vehicle takes its own start time right after this, with no await between
+        start_s.append(clock.now())
+        await hil.run_vehicle(vehicle, bus, clock, args.duration, writer)
+
     try:
-        asyncio.run(hil.run_vehicle(vehicle, bus, clock, args.duration,
-                                    writer))
+        asyncio.run(play())
     except KeyboardInterrupt:
         pass
     finally:
@@ -126,8 +133,22 @@ def cmd_sim(args) -> int:
         clock.close()
         if writer:
             writer.close()
+        if args.truth and start_s:
+            _write_truth(args.truth, vehicle.truth, start_s[0] + unix_offset_s)
     print(f"clutchd sim: {scenario.name}: {vehicle.t_s:.1f} s simulated, {vehicle.counters}")
     return EXIT_OK
+
+
+def _write_truth(path: str, truth, start_s: float) -> None:
+    """The vehicle's truth log as CSV (``TRUTH_FIELDS``), ``t_s`` as Unix time like ``--record``."""
+    import numpy as np
+
+    from clutchd.sim.truth import TRUTH_FIELDS
+
+    table = np.frombuffer(truth.data).reshape(-1, len(TRUTH_FIELDS)).copy()
+    table[:, 0] += start_s
+    np.savetxt(path, table, delimiter=",", header=",".join(TRUTH_FIELDS), comments="",
+               fmt=["%.6f"] + ["%.10g"] * (len(TRUTH_FIELDS) - 1))
 
 
 # -- clutchd demo -----------------------------------------------------------------------------
@@ -175,15 +196,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--bus", type=parse_bus, metavar="IFACE:CHANNEL", help="e.g. socketcan:vcan0")
     s.add_argument("--config", metavar="FILE", help="config whose can:/dbc: sections are used")
     s.add_argument("--record", metavar="FILE.log", help="write a candump -l log of the plant's and clutchd's frames")
+    s.add_argument("--truth", metavar="FILE.csv",
+                   help="write the plant's ground truth every 10 ms as CSV (columns: sim.truth.TRUTH_FIELDS, "
+                        "t_s in Unix time on the clock of --record's stamps)")
     s.add_argument("--torque-factor", type=float, metavar="C", help="engine ECU reports c x true torque")
     s.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds")
     s.set_defaults(func=cmd_sim)
 
-    try:  # TEMP-REPLAY until replay.py lands
-        from clutchd import replay
-        replay.add_subparser(sub)
-    except ImportError:
-        pass
+    from clutchd import replay
+
+    replay.add_subparser(sub)
     return p
 
 

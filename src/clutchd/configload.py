@@ -144,7 +144,6 @@ class _Walker:
             if name in kwargs:
                 self.fail(knode, sub, "duplicate key")
             value = self.build(hints[name], vnode, sub, _default_of(fields[name]))
-            value = _merge_entries(fields[name], hints[name], value)
             self.check_bounds(fields[name], value, vnode, sub)
             kwargs[name] = value
         try:
@@ -173,17 +172,6 @@ def _default_of(f: dataclasses.Field) -> Any:
         value = f.default_factory()
         return value if dataclasses.is_dataclass(value) else None
     return None
-
-
-def _merge_entries(f: dataclasses.Field, tp: Any, value: Any) -> Any:
-    """A table of sections (``dict[str, <dataclass>]``, e.g. ``mapping.frames``) given in
-    YAML overrides the default entries one by one instead of replacing the table, so
-    configuring one frame does not silently drop the settings of the others."""
-    if get_origin(tp) is not dict or not dataclasses.is_dataclass(get_args(tp)[1]):
-        return value
-    if f.default_factory is dataclasses.MISSING:
-        return value
-    return {**f.default_factory(), **value}
 
 
 def load_dataclass(cls: type, path: str | Path) -> Any:

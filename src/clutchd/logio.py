@@ -11,8 +11,9 @@ candump is read by a parser of our own (``bytes.split``, ``int(x, 16)``,
 ``binascii.unhexlify``) because python-can's ``CanutilsLogReader`` costs about
 4 us per line, which alone is most of the replay budget of a long log
 (``benchmarks/bench_replay.py`` measures both); on well-formed lines it yields
-exactly what python-can's reader yields (``tests/replay/test_logio.py``).
-``engine="python-can"`` uses python-can's reader instead.
+exactly what python-can's reader yields (``tests/replay/test_replay_logio.py``).
+``engine="python-can"`` uses python-can's reader instead. ``read_log_prefetched``
+runs the reading in a second process, for long logs.
 
 A reader only passes on what replay can use: frames of the selected channel
 whose key (``arbitration_id | EXTENDED_FLAG`` for 29-bit IDs, as in
@@ -37,14 +38,13 @@ ones are restarted after it (the bad line counted), BLF cannot be resynchronised
 from __future__ import annotations
 
 import binascii
-import dataclasses
 import io
 import multiprocessing
 import re
 import signal
 import zlib
 from collections.abc import Callable, Container, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
 
@@ -144,6 +144,11 @@ class _GunzipRaw(io.RawIOBase):
 
     def readable(self) -> bool:
         return True
+
+    def close(self) -> None:
+        if not self.closed:
+            self._raw.close()
+        super().close()
 
     def readinto(self, buffer: Any) -> int:
         while not self._out and not self._done:
@@ -254,12 +259,17 @@ def read_log(path: str | Path, wanted: Container[int] | None, channel: str | Non
         fmt = sniff(head)
         compressed = stream is not raw
         if fmt is None:
-            report.unreadable = ("empty file" if not head else
+            report.unreadable = (report.ended_early or "empty file" if not head else
                                  "not a CAN log (no candump -l, ASC or BLF record in its first lines)")
             return
         report.format = fmt + ("+gzip" if compressed else "")
         stream.close()
-        stream, raw = _open(path, report)
+        raw.close()
+        try:
+            stream, raw = _open(path, report)
+        except OSError as exc:
+            report.unreadable = f"cannot open: {exc.strerror or exc}"
+            return
         matches = channel_matcher(channel)
         if fmt == "candump" and engine != "python-can":
             yield from _candump_fast(stream, raw, report, wanted, matches)
@@ -334,7 +344,7 @@ def _prefetch_child(sender: Any, path: str | Path, wanted: Container[int] | None
 
 
 def _copy_report(source: ReadReport, target: ReadReport) -> None:
-    for f in dataclasses.fields(ReadReport):
+    for f in fields(ReadReport):
         setattr(target, f.name, getattr(source, f.name))
 
 
@@ -495,9 +505,19 @@ class _Unclosed:
 def _python_can(fmt: str, stream: BinaryIO, raw: BinaryIO, report: ReadReport,
                 wanted: Container[int] | None, matches: Callable[[Any], bool]) -> Iterator[Batch]:
     """A python-can reader, restarted after a bad record where the format allows it."""
-    lines = None
-    if fmt != "blf":
-        lines = _LineCounter(io.TextIOWrapper(stream, encoding="utf-8", errors="replace"))
+    if fmt == "blf":
+        yield from _python_can_frames(fmt, stream, None, raw, report, wanted, matches)
+        return
+    text = io.TextIOWrapper(stream, encoding="utf-8", errors="replace")
+    try:
+        yield from _python_can_frames(fmt, stream, _LineCounter(text), raw, report, wanted, matches)
+    finally:
+        text.close()     # closes ``stream`` too; the caller's close of it is then a no-op
+
+
+def _python_can_frames(fmt: str, stream: BinaryIO, lines: _LineCounter | None, raw: BinaryIO,
+                       report: ReadReport, wanted: Container[int] | None,
+                       matches: Callable[[Any], bool]) -> Iterator[Batch]:
 
     def where() -> str:
         return str(lines.line_no) if lines is not None else f"offset {raw.tell()}"

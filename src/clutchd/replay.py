@@ -48,13 +48,17 @@ import argparse
 import concurrent.futures
 import json
 import math
+import multiprocessing
 import operator
+import os
+import pickle
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Literal, TextIO
 
 from clutchd import config as config_mod
 from clutchd import logio, persist
@@ -74,7 +78,7 @@ MAX_SPANS = 1000               # invalid spans kept per log (all are counted)
 MAX_LISTED = 20                # gaps / dropped timestamps listed per log
 ROWS_PER_WRITE = 4096
 PROGRESS_INTERVAL_S = 0.1
-PREFETCH_MIN_BYTES = 16 << 20  # below this, starting a reading process costs more than it saves
+PARALLEL_MIN_BYTES = 16 << 20  # below this, starting helper processes costs more than they save
 _PENDING = -(1 << 62)          # "next tick" while a far-away frame waits for its successor
 APPLIED_OUTPUT = "target_pressure"
 
@@ -121,6 +125,8 @@ INPUT_COLUMNS = _input_columns()
 CSV_COLUMNS: tuple[str, ...] = (
     ("t",) + tuple(c for c, _, _ in OUTPUT_COLUMNS) + ("applied_pressure", "ctrl_mode", "inputs_valid")
     + tuple(c for c, _, _ in EXTRA_OUTPUT_COLUMNS) + ("request_valid",) + tuple(c for c, _, _ in INPUT_COLUMNS))
+# t to the microsecond, whole numbers as such, the rest with 10 significant digits
+ROW_FORMAT = "%.6f," + ",".join("%d" if c in INTEGER_COLUMNS else "%.10g" for c in CSV_COLUMNS[1:]) + "\n"
 CSV_UNITS: dict[str, str] = {
     "t": "s", **{c: u for c, _, u in OUTPUT_COLUMNS}, "applied_pressure": "bar", "ctrl_mode": "0-3",
     "inputs_valid": "0/1", **{c: u for c, _, u in EXTRA_OUTPUT_COLUMNS}, "request_valid": "0/1",
@@ -142,12 +148,12 @@ class AppliedPressureTap:
     def __init__(self, tx: TxFrame, message: Any, frame_cfg: FrameConfig | None,
                  validity: ValidityParams, period_s: float) -> None:
         route = next(r for r in tx.outputs if r.name == APPLIED_OUTPUT)
-        signal = [tx.codec.names[route.index]]
+        names = [tx.codec.names[route.index]]
         try:
-            rx = _rx_frame(message, signal, frame_cfg)
+            rx = _rx_frame(message, names, frame_cfg)
         except MappingError:   # no cycle time in the DBC: clutchd sends it every tick
             frame_cfg = replace(frame_cfg or FrameConfig(), timeout_s=validity.timeout_periods * period_s)
-            rx = _rx_frame(message, signal, frame_cfg)
+            rx = _rx_frame(message, names, frame_cfg)
         # internal = factor * bus + offset, the inverse of the packer's bus = (internal - offset) / factor
         applied = InputRoute(name="applied_target_pressure", attr="applied_target_pressure_bar",
                              sources=((0, 0),), factor=route.factor, offset=route.offset,
@@ -179,33 +185,132 @@ def applied_pressure_tap(cfg: Config, plan: Plan) -> AppliedPressureTap | None:
     return None
 
 
+# ------------------------------------------------------------------ the CSV
+
+
+def _needs_indices() -> tuple[tuple[int, tuple[int, ...]], ...]:
+    inputs = {name: i for i, (name, _, _) in enumerate(INPUT_COLUMNS)}
+    outputs = {name: i for i, (name, _, _) in enumerate(OUTPUT_COLUMNS)}
+    return tuple((outputs[o], tuple(inputs[i] for i in ins)) for o, ins in OUTPUT_NEEDS.items())
+
+
+_NEEDS = _needs_indices()
+
+# One tick as the replay hands it over: (t_s, outputs, applied_pressure_bar, ctrl_mode,
+# inputs_valid, extra outputs, request_valid, inputs), the tuples in OUTPUT_COLUMNS,
+# EXTRA_OUTPUT_COLUMNS and INPUT_COLUMNS order.
+Row = tuple[float, tuple, float, int, bool, tuple, bool, tuple]
+
+
+def format_rows(rows: Sequence[Row]) -> str:
+    """CSV text of ``rows``: an estimate whose inputs are missing (OUTPUT_NEEDS) and every
+    NaN become empty fields."""
+    lines = []
+    for t_s, outs, applied, mode, valid, extras, request, ins in rows:
+        for o, needed in _NEEDS:
+            for i in needed:
+                if ins[i] != ins[i]:
+                    outs = outs[:o] + (NAN,) + outs[o + 1:]
+                    break
+        lines.append(ROW_FORMAT % (t_s, *outs, applied, mode, valid, *extras, request, *ins))
+    return "".join(lines).replace("nan", "")
+
+
+class CsvSink:
+    """The CSV of one replay: one row per tick, formatted and written ROWS_PER_WRITE at a time.
+
+    ``format_rows`` runs here or, with ``in_child``, in a second process that
+    gets the rows pickled: formatting ~30 numbers per tick is a large share of
+    what replay adds to the core, and on a long log it then runs beside the
+    replay. Both ways write the same bytes.
+    """
+
+    def __init__(self, path: str | Path, in_child: bool = False) -> None:
+        self._rows: list[Row] = []
+        self._file: TextIO | None = None
+        self._child = None
+        header = ",".join(CSV_COLUMNS) + "\n"
+        if in_child:
+            context = multiprocessing.get_context(
+                "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
+            receiver, self._conn = context.Pipe(duplex=False)
+            self._child = context.Process(target=_csv_child, args=(receiver, str(path), header), daemon=True)
+            self._child.start()
+            receiver.close()
+        else:
+            self._file = open(path, "w", newline="", encoding="ascii")  # noqa: SIM115 - closed in close()
+            self._file.write(header)
+
+    def add(self, row: Row) -> None:
+        self._rows.append(row)
+        if len(self._rows) >= ROWS_PER_WRITE:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._rows:
+            return
+        if self._child is not None:
+            try:
+                self._conn.send_bytes(pickle.dumps(self._rows, pickle.HIGHEST_PROTOCOL))
+            except OSError as exc:     # BrokenPipeError: it could not write and stopped
+                raise OSError(f"the CSV writing process stopped ({exc})") from None
+        else:
+            self._file.write(format_rows(self._rows))
+        self._rows = []
+
+    def close(self) -> None:
+        self.flush()
+        if self._child is not None:
+            self._conn.send_bytes(b"")
+            self._conn.close()
+            self._child.join()
+            if self._child.exitcode:
+                raise OSError(f"the CSV writing process failed (exit code {self._child.exitcode})")
+        else:
+            self._file.close()
+
+
+def _csv_child(receiver: Any, path: str, header: str) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's: it sends what it has
+    with open(path, "w", newline="", encoding="ascii") as f:
+        f.write(header)
+        while True:
+            try:
+                rows = pickle.loads(receiver.recv_bytes())
+            except (EOFError, OSError, pickle.UnpicklingError, ValueError):
+                break   # the end (b"" does not unpickle), or a send cut short by Ctrl-C
+            f.write(format_rows(rows))
+
+
 # ------------------------------------------------------------------ the replay core
 
 
 @dataclass
 class Spans:
-    """Intervals [start_s, end_s] where a flag was False; the first MAX_SPANS kept."""
+    """Runs of ticks where a flag was False, as [first tick, last tick] in s; the first MAX_SPANS kept."""
 
+    dt_s: float
     spans: list[list[float]] = field(default_factory=list)
     count: int = 0
     total_s: float = 0.0
     _start_s: float | None = None
 
-    def update(self, ok: bool, t_s: float, dt_s: float) -> None:
+    def update(self, ok: bool, t_s: float) -> None:
+        """The flag changed to ``ok`` at the tick ``t_s``."""
         if ok:
             if self._start_s is not None:
-                self._close(t_s - dt_s)
+                self._close(t_s - self.dt_s)
         elif self._start_s is None:
             self._start_s = t_s
 
-    def finish(self, t_s: float) -> None:
+    def finish(self, last_tick_s: float) -> None:
         if self._start_s is not None:
-            self._close(t_s)
+            self._close(last_tick_s)
 
     def _close(self, end_s: float) -> None:
         start_s, self._start_s = self._start_s, None
         self.count += 1
-        self.total_s += end_s - start_s
+        self.total_s += end_s - start_s + self.dt_s     # each tick stands for one period
         if len(self.spans) < MAX_SPANS:
             self.spans.append([round(start_s, 6), round(end_s, 6)])
 
@@ -220,12 +325,12 @@ class Replayer:
     (frames of keys the plan does not use should be filtered out beforehand:
     they would be counted as unknown by the parser but also move the timeline),
     then ``finish()``. ``tick_origin_s``: the time of tick 0 (default: the first
-    frame's). ``csv``: a text file for the rows (header written here) or None.
+    frame's). ``csv``: where the rows go, or None.
     ``on_tick(t_s, inputs, outputs)`` after every tick (both objects are reused).
     """
 
     def __init__(self, cfg: Config, plan: Plan, learned: LearnedState | None = None,
-                 tap: AppliedPressureTap | None = None, csv: TextIO | None = None,
+                 tap: AppliedPressureTap | None = None, csv: CsvSink | None = None,
                  tick_origin_s: float | None = None, max_gap_s: float = DEFAULT_MAX_GAP_S,
                  on_tick: Callable[[float, TickInputs, TickOutputs], None] | None = None) -> None:
         self.pipeline = Pipeline(plan, cfg.validity, cfg.control, cfg.loop.period_s, learned)
@@ -235,13 +340,13 @@ class Replayer:
         self.tap = tap
         self.on_tick = on_tick
         self._csv = csv
-        self._rows: list[str] = []
         self._origin_fixed = tick_origin_s is not None
         self.origin_s: float | None = tick_origin_s
         self._next_us = _PENDING     # the first frame waits for the second one (timestamp check)
         self._saved_next_us = 0
         self._pending: tuple[int, float, int, bytes] | None = None
         self._deferred: list[tuple[int, bytes]] = []
+        self._tap_seen = False
         self._last_us = 0
         self._seen_frame = False
         self.ticks = 0
@@ -253,8 +358,8 @@ class Replayer:
         self.n_gaps = 0
         self.bad_timestamps: list[str] = []
         self.n_bad_timestamps = 0
-        self.measurements = Spans()
-        self.request = Spans()
+        self.measurements = Spans(self.dt_s)
+        self.request = Spans(self.dt_s)
         self._measurements_valid: bool | None = None   # the flags' last values (spans change there)
         self._request_valid: bool | None = None
         start = self.pipeline.learned_state()
@@ -263,14 +368,6 @@ class Replayer:
         self._input_get = operator.attrgetter(*(a for _, a, _ in INPUT_COLUMNS))
         self._output_get = operator.attrgetter(*(a for _, a, _ in OUTPUT_COLUMNS))
         self._extra_get = operator.attrgetter(*(a for _, a, _ in EXTRA_OUTPUT_COLUMNS))
-        input_index = {name: i for i, (name, _, _) in enumerate(INPUT_COLUMNS)}
-        output_index = {name: i for i, (name, _, _) in enumerate(OUTPUT_COLUMNS)}
-        self._needs = tuple((output_index[o], tuple(input_index[i] for i in ins))
-                            for o, ins in OUTPUT_NEEDS.items())
-        self._row_format = "%.6f," + ",".join("%d" if c in INTEGER_COLUMNS else "%.10g"
-                                              for c in CSV_COLUMNS[1:]) + "\n"
-        if csv is not None:
-            csv.write(",".join(CSV_COLUMNS) + "\n")
 
     # ---------------------------------------------------------------- frames
 
@@ -300,7 +397,8 @@ class Replayer:
                 self._tap_frame(t_us, data, next_us)
             else:
                 update(t_us / US_PER_S, key, data)
-            last_us = t_us
+            if t_us > last_us:
+                last_us = t_us
         self._next_us = next_us
         self._last_us = max(last_us, self._last_us)
 
@@ -371,6 +469,7 @@ class Replayer:
         self.max_late_s = max(self.max_late_s, (next_us - self.dt_us - t_us) / US_PER_S)
 
     def _tap_frame(self, t_us: int, data: bytes, next_us: int) -> None:
+        self._tap_seen = True
         # a command stamped at a tick's instant acts after that tick (module docstring)
         if t_us == next_us:
             self._deferred.append((t_us, data))
@@ -390,7 +489,8 @@ class Replayer:
 
     def _tick(self, t_us: int) -> None:
         t_s = t_us / US_PER_S
-        applied = self.tap.value(t_s) if self.tap is not None else NAN
+        # before the log's first applied-pressure frame the tap's answer is NaN (never received)
+        applied = self.tap.value(t_s) if self._tap_seen else NAN
         out = self.pipeline.step(t_s, applied)
         if self._deferred:
             for f_us, data in self._deferred:
@@ -399,24 +499,14 @@ class Replayer:
         inp = self.pipeline.inputs
         if inp.measurements_valid is not self._measurements_valid:
             self._measurements_valid = inp.measurements_valid
-            self.measurements.update(inp.measurements_valid, t_s, self.dt_s)
+            self.measurements.update(inp.measurements_valid, t_s)
         if inp.request_valid is not self._request_valid:
             self._request_valid = inp.request_valid
-            self.request.update(inp.request_valid, t_s, self.dt_s)
+            self.request.update(inp.request_valid, t_s)
         if self._csv is not None:
-            ins = self._input_get(inp)
-            outs = self._output_get(out)
-            for o, needed in self._needs:
-                for i in needed:
-                    if ins[i] != ins[i]:
-                        outs = outs[:o] + (NAN,) + outs[o + 1:]
-                        break
-            row = self._row_format % (
-                t_s, *outs, applied if applied == applied else out.target_pressure_bar, out.ctrl_mode,
-                inp.measurements_valid, *self._extra_get(out), inp.request_valid, *ins)
-            self._rows.append(row.replace("nan", "") if "n" in row else row)
-            if len(self._rows) >= ROWS_PER_WRITE:
-                self.flush()
+            self._csv.add((t_s, self._output_get(out), applied if applied == applied else out.target_pressure_bar,
+                           out.ctrl_mode, inp.measurements_valid, self._extra_get(out), inp.request_valid,
+                           self._input_get(inp)))
         if self.first_tick_s is None:
             self.first_tick_s = t_s
         self.last_tick_s = t_s
@@ -424,13 +514,8 @@ class Replayer:
         if self.on_tick is not None:
             self.on_tick(t_s, inp, out)
 
-    def flush(self) -> None:
-        if self._csv is not None and self._rows:
-            self._csv.write("".join(self._rows))
-            self._rows.clear()
-
     def finish(self, interrupted: bool = False) -> None:
-        """Run the ticks up to and including the last frame (unless interrupted); flush."""
+        """Run the ticks up to and including the last frame (unless interrupted)."""
         if self._pending is not None:
             if self._saved_next_us == _PENDING:
                 # a one-frame log: nothing contradicts its timestamp
@@ -450,7 +535,6 @@ class Replayer:
         end_s = self.last_tick_s
         self.measurements.finish(end_s)
         self.request.finish(end_s)
-        self.flush()
 
     # ---------------------------------------------------------------- results
 
@@ -488,19 +572,26 @@ class Replayer:
 def replay_frames(frames: Iterable[tuple[float, int, bytes]], cfg: Config, plan: Plan | None = None,
                   learned: LearnedState | None = None, csv_path: str | Path | None = None,
                   on_tick: Callable[[float, TickInputs, TickOutputs], None] | None = None,
-                  tick_origin_s: float | None = None,
-                  max_gap_s: float = DEFAULT_MAX_GAP_S) -> tuple[Replayer, dict[str, Any]]:
+                  tick_origin_s: float | None = None, max_gap_s: float = DEFAULT_MAX_GAP_S,
+                  log_command: bool = True) -> tuple[Replayer, dict[str, Any]]:
     """Replay ``(t_s, key, data)`` frames (a recording, a log read by ``logio``) through the Pipeline.
 
-    The hook for tests and the demo: e.g. the frames a closed-loop run recorded,
-    with ``tick_origin_s`` = the run's first tick, reproduce its ticks. Frames of
-    keys the plan does not use are counted and dropped (as ``logio`` does), so
-    they do not move the timeline. Returns the finished ``Replayer`` (its
-    ``pipeline.learned_state()``) and its summary.
+    The hook for tests and the demo. Frames of keys the plan does not use are
+    counted and dropped (as ``logio`` does), so they do not move the timeline.
+    ``log_command=False``: the log's CCU_1 is ignored, the adapters learn from
+    clutchd's own command (``--own-command``). Returns the finished ``Replayer``
+    (its ``pipeline.learned_state()``) and its summary.
+
+    A closed-loop run of clutchd on the simulated clock (``hil.closed_loop``,
+    its frames recorded) is reproduced tick for tick with ``log_command=False``
+    (CCU_1 on the bus is clutchd's command rounded to the signal's resolution,
+    the run learned from the unrounded one) and ``tick_origin_s`` = the run's
+    first tick minus 1 us: there a frame stamped at a tick's instant reaches
+    the daemon at the next tick (``tests/replay/test_replay_closed_loop.py``).
     """
     if plan is None:
         plan, _ = config_mod.compile(cfg)
-    tap = applied_pressure_tap(cfg, plan)
+    tap = applied_pressure_tap(cfg, plan) if log_command else None
     wanted = used_keys(plan, tap)
     unknown: dict[int, int] = {}
 
@@ -511,7 +602,7 @@ def replay_frames(frames: Iterable[tuple[float, int, bytes]], cfg: Config, plan:
             else:
                 unknown[frame[1]] = unknown.get(frame[1], 0) + 1
 
-    csv = open(csv_path, "w", newline="", encoding="ascii") if csv_path is not None else None  # noqa: SIM115
+    csv = CsvSink(csv_path) if csv_path is not None else None
     try:
         replayer = Replayer(cfg, plan, learned, tap, csv, tick_origin_s, max_gap_s, on_tick)
         replayer.feed(known(frames))
@@ -540,7 +631,10 @@ class Options:
     plot: bool = False
     engine: logio.Engine = "auto"
     progress: bool = False
-    prefetch_min_bytes: int = PREFETCH_MIN_BYTES    # logs this large are read by a second process
+    log_command: bool = True       # the log's CCU_1 is the applied pressure (False: --own-command)
+    # read the log and format the CSV in processes beside the replay: "auto" = for logs of
+    # PARALLEL_MIN_BYTES or more while a core is free (use_helpers)
+    helpers: Literal["auto", "always", "never"] = "auto"
 
 
 @dataclass
@@ -549,7 +643,8 @@ class LogResult:
     summary: dict[str, Any]
     learned: LearnedState
     interrupted: bool = False
-    readable: bool = True
+    replayed: bool = True          # the log was readable and gave at least one tick
+    channel: str | None = None
 
 
 class Progress:
@@ -584,21 +679,39 @@ class Progress:
             self.stream.flush()
 
 
+def use_helpers(path: str | Path) -> bool:
+    """A long log on a machine with a core to spare (1-minute load average): the reading
+    and the CSV formatting then take ~15% off the replay's own process. On a busy
+    machine the helpers would only compete with it."""
+    if logio.file_size(path) < PARALLEL_MIN_BYTES:
+        return False
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        return False
+    return cores - load >= 1.0
+
+
 def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState | None, options: Options,
                out_name: str) -> LogResult:
     """Replay one log file into ``options.out_dir/<out_name>.csv`` + ``.summary.json`` (+ ``.png``)."""
     t0 = time.perf_counter()
-    tap = applied_pressure_tap(cfg, plan)
+    tap = applied_pressure_tap(cfg, plan) if options.log_command else None
     report = logio.ReadReport(str(path))
     options.out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = options.out_dir / f"{out_name}.csv"
     progress = Progress(Path(path).name, options.progress)
     interrupted = False
-    with open(csv_path, "w", newline="", encoding="ascii") as csv:
+    parallel = options.helpers == "always" or (options.helpers == "auto" and use_helpers(path))
+    csv = CsvSink(csv_path, in_child=parallel)
+    try:
         replayer = Replayer(cfg, plan, learned, tap, csv, max_gap_s=options.max_gap_s)
+        read = logio.read_log_prefetched if parallel else logio.read_log
         try:
-            read = (logio.read_log_prefetched if logio.file_size(path) >= options.prefetch_min_bytes
-                    else logio.read_log)
             for batch in read(path, used_keys(plan, tap), options.channel, report, options.engine):
                 replayer.feed(batch)
                 progress.update(report.bytes_read, report.bytes_total, replayer.last_tick_s)
@@ -607,6 +720,8 @@ def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState 
         finally:
             progress.close()
         replayer.finish(interrupted)
+    finally:
+        csv.close()
     wall_s = time.perf_counter() - t0
     summary = replayer.summary()
     summary["log"] = report.to_dict()
@@ -615,16 +730,18 @@ def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState 
     summary["wall_s"] = round(wall_s, 3)
     summary["speed_x_real_time"] = round(summary["duration_s"] / wall_s, 1) if wall_s > 0 else None
     summary["interrupted"] = interrupted
+    summary["helper_processes"] = parallel
     summary["missing_inputs"] = missing_inputs(plan, summary)
     summary["applied_pressure_source"] = (
-        f"log ({tap.name})" if tap is not None and summary["applied_pressure_frames"] else "clutchd's own command")
+        f"log ({tap.name})" if tap is not None and summary["applied_pressure_frames"] else
+        "clutchd's own command" + ("" if options.log_command else " (--own-command)"))
     if options.plot and not interrupted and replayer.ticks:
         summary["plot"] = plot_csv(csv_path, options.out_dir / f"{out_name}.png", Path(path).name)
     with open(options.out_dir / f"{out_name}.summary.json", "w", encoding="utf-8") as f:
         json.dump(summary, f, indent=1, allow_nan=False, default=str)
         f.write("\n")
-    return LogResult(str(path), summary, replayer.pipeline.learned_state(), interrupted,
-                     readable=not report.unreadable)
+    return LogResult(str(path), summary, replayer.pipeline.learned_state(), interrupted, channel=options.channel,
+                     replayed=not report.unreadable and replayer.ticks > 0)
 
 
 def missing_inputs(plan: Plan, summary: dict[str, Any]) -> dict[str, list[str]]:
@@ -705,7 +822,8 @@ Open loop: the clutch in the log was driven by whatever target pressure was on
 the bus. If the log holds clutchd's CCU_1 frames (the mapped target_pressure
 output), their target pressure is the one the adapters learn from
 (applied_pressure); clutchd's own command is computed and written beside it
-(target_pressure). Without CCU_1, clutchd's own command is used.
+(target_pressure). Without CCU_1, or with --own-command, clutchd's own
+command is used.
 
 Learned values start nominal or from --state; several logs are one vehicle
 history (each a daemon run starting from the values the previous one ended
@@ -727,6 +845,8 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
                    help="replay each log separately from the same start, in parallel processes")
     p.add_argument("--channel", metavar="CH",
                    help="only frames of this channel: candump name (can0); in ASC/BLF can0 is channel 0")
+    p.add_argument("--own-command", action="store_true",
+                   help="ignore the log's CCU_1: learn from clutchd's own command (a log of clutchd itself)")
     p.add_argument("--max-gap", type=float, default=DEFAULT_MAX_GAP_S, metavar="S",
                    help="a jump in time larger than this is a gap or a corrupt timestamp (default: %(default)s)")
     p.add_argument("--jobs", type=int, default=0, metavar="N",
@@ -781,7 +901,7 @@ def run(args: argparse.Namespace) -> int:
         _say(f"inputs not mapped, empty in the CSV: {', '.join(plan.unmapped_inputs)}"
              + (f"; estimates left empty: {', '.join(outs)}" if outs else ""))
     options = Options(out_dir=Path(args.out), channel=args.channel, max_gap_s=args.max_gap, plot=args.plot,
-                      progress=sys.stderr.isatty())
+                      progress=sys.stderr.isatty(), log_command=not args.own_command)
     names = out_names(args.logs)
     if args.plot:
         try:
@@ -790,24 +910,28 @@ def run(args: argparse.Namespace) -> int:
             _say("--plot needs matplotlib: pip install 'clutchd[plot]' (CSV and summary are still written)")
             options.plot = False
     if args.independent and len(args.logs) > 1:
-        results = _run_independent(args, options, names, learned)
+        results, interrupted = _run_independent(args, options, names, learned)
     else:
-        results = []
+        results, interrupted = [], False
         for path, name in zip(args.logs, names):
-            result = replay_log(path, cfg, plan, learned, options, name)
+            try:
+                result = replay_log(path, cfg, plan, learned, options, name)
+            except OSError as exc:    # the output cannot be written (the log's problems are reported)
+                _say(f"{path}: cannot write the results to {options.out_dir}: {exc}")
+                return EXIT_RUNTIME
             results.append(result)
-            print_summary(result, plan)
+            print_summary(result)
             learned = result.learned
             if result.interrupted:
+                interrupted = True
                 break
-    interrupted = any(r.interrupted for r in results)
     if args.save_state and results:
         persist.save_atomic(Path(args.save_state), results[-1].learned.to_dict())
         _say(f"learned values written to {args.save_state}")
     if interrupted:
         _say("interrupted: what was replayed so far is written")
         return EXIT_INTERRUPTED
-    return EXIT_OK if all(r.readable for r in results) else EXIT_RUNTIME
+    return EXIT_OK if all(r.replayed for r in results) else EXIT_RUNTIME
 
 
 def _replay_one(config_path: str | None, log_path: str, name: str, options: Options,
@@ -816,46 +940,67 @@ def _replay_one(config_path: str | None, log_path: str, name: str, options: Opti
     cfg = config_mod.load(config_path)
     plan, _ = config_mod.compile(cfg)
     state = LearnedState.from_dict(learned, cfg.control)[0] if learned is not None else None
-    return replay_log(log_path, cfg, plan, state, options, name)
+    try:
+        return replay_log(log_path, cfg, plan, state, options, name)
+    except OSError as exc:    # the output cannot be written
+        return LogResult(log_path, {"error": f"cannot write the results to {options.out_dir}: {exc}"},
+                         state or LearnedState.nominal(cfg.control), replayed=False)
 
 
 def _run_independent(args: argparse.Namespace, options: Options, names: list[str],
-                     learned: LearnedState | None) -> list[LogResult]:
-    plan, _ = config_mod.compile(config_mod.load(args.config))
-    options = replace(options, progress=False)
-    jobs = args.jobs or None
+                     learned: LearnedState | None) -> tuple[list[LogResult], bool]:
+    """Each log in a process of its own, all from ``learned``; (results in log order, interrupted)."""
+    # the pool already uses the cores: no reading/formatting processes beside each replay
+    options = replace(options, progress=False, helpers="never")
     state = learned.to_dict() if learned is not None else None
     results: dict[str, LogResult] = {}
-    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs) as pool:
+    interrupted = False
+    with concurrent.futures.ProcessPoolExecutor(max_workers=args.jobs or None) as pool:
         futures = {pool.submit(_replay_one, args.config, path, name, options, state): name
                    for path, name in zip(args.logs, names)}
         try:
             for future in concurrent.futures.as_completed(futures):
                 result = future.result()
                 results[futures[future]] = result
-                print_summary(result, plan)
-        except KeyboardInterrupt:
+                print_summary(result)
+        except KeyboardInterrupt:   # the workers got it too and keep what they wrote
+            interrupted = True
             for future in futures:
                 future.cancel()
-            return [r for r in results.values()] + [LogResult("", {}, learned, interrupted=True)]
-    return [results[n] for n in names if n in results]
+    ordered = [results[n] for n in names if n in results]
+    return ordered, interrupted or any(r.interrupted for r in ordered)
 
 
-def print_summary(result: LogResult, plan: Plan) -> None:
+def print_summary(result: LogResult) -> None:
     """A few lines per log on stdout; the JSON has everything."""
     s = result.summary
-    log = s["log"]
     name = Path(result.path).name
+    if "error" in s:
+        print(f"{name}: not replayed: {s['error']}")
+        return
+    log = s["log"]
     if log["unreadable"]:
         print(f"{name}: not replayed: {log['unreadable']}")
         return
     speed = f", {s['speed_x_real_time']:.0f}x real time" if s.get("speed_x_real_time") else ""
     print(f"{name}: {log['format']}, {s['duration_s']:.1f} s of log, {s['ticks']} ticks in {s['wall_s']:.2f} s{speed}"
           + (" (INTERRUPTED)" if result.interrupted else ""))
-    print(f"  frames: {log['records']} read, {log['frames']} used, {log['other_channel']} other channels, "
-          f"{log['unknown_id_frames']} of {len(log['unknown_ids'])} unknown IDs, {log['bad_records']} bad"
+    print(f"  frames: {log['records']} read, {log['frames']} used, {log['other_channel']} of other channels, "
+          f"{log['unknown_id_frames']} of {len(log['unknown_ids'])} IDs not in the mapping, "
+          f"{log['bad_records']} bad"
           + (f"; channels {', '.join(log['channels'])} mixed (select one with --channel)"
              if len(log["channels"]) > 1 and log["other_channel"] == 0 else ""))
+    if not s["ticks"]:
+        print(f"  nothing to replay: no frame of the mapped IDs"
+              + (f" on channel {result.channel}" if result.channel else "")
+              + (f" (channels in the log: {', '.join(log['channels'])})" if log["channels"] else ""))
+        return
+    if log["unknown_ids"]:
+        top = list(log["unknown_ids"].items())[:3]
+        where = "line" if "blf" not in log["format"] else "at"
+        print("  IDs not in the mapping: "
+              + ", ".join(f"{k} x{v['frames']} (first {where} {v['first'].rsplit(':', 1)[-1]})" for k, v in top)
+              + (f", +{len(log['unknown_ids']) - 3} more in the JSON" if len(log["unknown_ids"]) > 3 else ""))
     for problem in log["problems"][:5]:
         print(f"  bad record: {problem}")
     if log["ended_early"]:

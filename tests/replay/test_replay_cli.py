@@ -11,7 +11,7 @@ import sys
 import cantools
 import pytest
 
-from conftest import convert, read_csv, run_cli
+from replay_helpers import convert, read_csv, run_cli
 from logsynth import DBC, INPUT_FRAMES, synth_log
 from clutchd import config as config_mod
 from clutchd import logio, replay
@@ -239,3 +239,24 @@ def test_a_file_that_is_not_a_log_is_reported_and_the_others_replayed(tmp_path, 
     out = capsys.readouterr().out
     assert "junk.log: not replayed: not a CAN log" in out and (tmp_path / "can0.csv").exists()
     assert math.isfinite(summary_of(tmp_path, "can0")["duration_s"])
+
+
+def test_helper_processes_for_long_logs_write_the_same_csv(tmp_path, two_channel_log):
+    cfg = config_mod.load()
+    plan, _ = config_mod.compile(cfg)
+    results = []
+    for name, helpers in (("inline", "never"), ("parallel", "always")):
+        options = replay.Options(out_dir=tmp_path, channel="can0", helpers=helpers)
+        results.append(replay.replay_log(two_channel_log, cfg, plan, None, options, name))
+    assert (tmp_path / "inline.csv").read_bytes() == (tmp_path / "parallel.csv").read_bytes()
+    assert results[0].summary["log"] == results[1].summary["log"]
+    assert [r.summary["helper_processes"] for r in results] == [False, True]
+
+
+def test_the_adapters_learn_from_the_applied_pressure(tmp_path, can0_log, no_ccu1_log):
+    # the same inputs, with and without the log's CCU_1: only the p_t the adapters see differs
+    assert run_cli(can0_log, "--out", tmp_path / "a") == 0
+    assert run_cli(no_ccu1_log, "--out", tmp_path / "b") == 0
+    with_ccu1, without = summary_of(tmp_path / "a", "can0"), summary_of(tmp_path / "b", "no-ccu1")
+    assert with_ccu1["engagements"] > 0 and without["engagements"] > 0
+    assert with_ccu1["learned_final"]["rls_x"] != without["learned_final"]["rls_x"]

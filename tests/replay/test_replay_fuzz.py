@@ -15,7 +15,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import convert, run_cli
+from replay_helpers import convert, run_cli
 from logsynth import synth_log
 from clutchd import replay
 

@@ -6,7 +6,7 @@ import gzip
 
 import pytest
 
-from conftest import RAV4_LOG, convert
+from replay_helpers import RAV4_LOG, convert
 from clutchd.bus.codec import EXTENDED_FLAG
 from clutchd.logio import MAX_LINE_BYTES, channel_matcher, iter_frames, sniff
 
@@ -170,3 +170,18 @@ def test_channel_names_match_python_cans_numbering():
     can0 = channel_matcher("can0")
     assert can0("can0") and can0(0) and not can0("can1") and not can0(1) and not can0("vcan0")
     assert channel_matcher(None)("anything")
+
+
+def test_the_prefetching_reader_gives_the_same_batches_and_report(two_channel_log):
+    import multiprocessing
+
+    from clutchd.logio import ReadReport, read_log, read_log_prefetched
+    inline, child = ReadReport(str(two_channel_log)), ReadReport(str(two_channel_log))
+    a = list(read_log(two_channel_log, {0x100, 0x200}, "can0", inline))
+    b = list(read_log_prefetched(two_channel_log, {0x100, 0x200}, "can0", child))
+    assert a == b and inline == child and inline.frames == 1600
+    # stopping early (Ctrl-C in the replay) ends the reading process
+    batches = read_log_prefetched(two_channel_log, None, None, ReadReport(str(two_channel_log)))
+    next(batches)
+    batches.close()
+    assert multiprocessing.active_children() == []

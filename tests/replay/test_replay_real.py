@@ -12,7 +12,7 @@ import can
 import cantools
 import pytest
 
-from conftest import RAV4_LOG, REAL, REPO, read_csv, run_cli
+from replay_helpers import RAV4_LOG, REAL, REPO, read_csv, run_cli
 from clutchd import config as config_mod
 from clutchd.core.controller import ControllerParams
 

@@ -73,7 +73,8 @@ def test_unknown_key_message_lists_the_known_keys(tmp_path):
         config_mod.load(path)
 
 
-def test_frames_override_one_entry_keeps_the_others(tmp_path):
+def test_a_frames_table_replaces_the_default_one(tmp_path):
+    """A production DBC's frames table must not inherit clutchd's own frames."""
     path = tmp_path / "c.yaml"
     path.write_text(textwrap.dedent("""\
         mapping:
@@ -82,8 +83,8 @@ def test_frames_override_one_entry_keeps_the_others(tmp_path):
               e2e: none
         """))
     cfg = config_mod.load(path)
-    assert cfg.mapping.frames["EMS_1"].e2e == "none"
-    assert cfg.mapping.frames["HCU_1"].e2e == "j1850"
+    assert cfg.mapping.frames == {"EMS_1": config_mod.Config().mapping.frames["EMS_1"].__class__(e2e="none")}
+    assert config_mod.Config().mapping.frames["HCU_1"].e2e == "j1850"
 
 
 def test_config_is_frozen():

@@ -64,7 +64,8 @@ class Controller:
     """The functional core: ``step(inp) -> out`` once per tick of ``dt_s``."""
 
     __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "adaptation", "feedforward", "out",
-                 "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque")
+                 "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
+                 "_p_applied_max")
 
     def __init__(self, params: ControllerParams, dt_s: float, learned: LearnedState | None = None) -> None:
         require(dt_s > 0.0, f"dt_s must be > 0, got {dt_s}")
@@ -86,6 +87,7 @@ class Controller:
         self.feedforward = Feedforward(params.feedforward, params.fallback, fn, dt_s)
         self._l_min, self._l_max = params.netorque.l_min, params.netorque.l_max
         self._torque_req_max = params.feedforward.torque_abs_max_nm
+        self._p_applied_max = params.gate.p_max_bar
         self._l_used = self.netorque.torque_constant
         self._est_eng_torque = 0.0
         self.out = TickOutputs()
@@ -98,8 +100,11 @@ class Controller:
         t_e_nom = inp.eng_torque_nom_nm
         mode_req = inp.clutch_mode_req
         torque_req = inp.clutch_torque_req_nm
-        # p_t acting on the clutch since the last sample (commanded last tick)
-        p_applied = self.feedforward.p_bar
+        # p_t acting on the clutch since the last sample: commanded last tick, or, in an
+        # open-loop replay of a log with CCU_1 frames, the one that was on the bus
+        p_applied = inp.applied_target_pressure_bar
+        if not 0.0 <= p_applied <= self._p_applied_max:  # NaN: clutchd's own command
+            p_applied = self.feedforward.p_bar
 
         # 2. validity
         measurements_ok = inp.measurements_valid is True
@@ -129,10 +134,10 @@ class Controller:
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
                 adaptation.end_engagement()
-            adaptation.step(p_applied, detector.torque_nm, data_ok)
+            adaptation.step(p_applied, detector.torque_nm, data_ok, inp.oil_temp_degc)
         else:
             # frozen: no detection, no adaptation; the actuator model still follows p_t
-            adaptation.step(p_applied, 0.0, False)
+            adaptation.step(p_applied, 0.0, False, inp.oil_temp_degc)
 
         # 7. feedforward (W37-W39 corrected), rate-limited; fallback on an invalid request
         self.feedforward.step(request_ok, mode_req, torque_req, adaptation.alpha, adaptation.beta,
