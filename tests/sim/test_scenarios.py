@@ -29,7 +29,7 @@ def engagement_windows(tr) -> list[np.ndarray]:
 
 
 def test_shipped_scenarios_load():
-    assert builtin_scenarios() == ["drive", "idle-slip", "idle-slip-long"]
+    assert builtin_scenarios() == ["drive", "idle-slip", "idle-slip-long", "idle-slip-short"]
     sc = {name: load_scenario(name) for name in builtin_scenarios()}
     assert sc["idle-slip"].kind == "idle-slip" and sc["drive"].kind == "drive"
     assert sum(b.count for b in sc["idle-slip"].idle_slip.blocks.values()) == 10
