@@ -132,6 +132,10 @@ mapping:
       signal: CCU_2.EngagementCount
       unit: ''
       overflow: wrap
+    fault_flags:
+      signal: CCU_2.FaultFlags
+      unit: ''
+      overflow: clamp
     slope_gain:
       signal: CCU_3.SlopeGain
       unit: ''
@@ -199,6 +203,8 @@ validity:
   trip_level: 6
   recover_level: 0
   bucket_max: 10
+  request_torque_abs_max_nm: 500.0
+  request_torque_rise_nm_s: 3000.0
 loop:
   period_s: 0.01
   ccu3_every: 10
@@ -207,7 +213,7 @@ loop:
   lateness_window: 6000
 control:
   observer:
-    bandwidth_hz: 2.5
+    bandwidth_hz: 3.5
     bandwidth_kind: natural
     reinit_after_s: 0.05
     settle_s: 0.3
@@ -253,6 +259,12 @@ control:
     beta_max_bar: 1.0
     actuator_delay_s: 0.02
     actuator_lag_s: 0.06
+    actuator_play_temp_degc:
+    - -20.0
+    - 110.0
+    actuator_play_bar:
+    - 0.2
+    - 0.05
     independent:
       band_lo_nm: 8.0
       band_hi_nm: 40.0
@@ -361,3 +373,12 @@ state:
   save_interval_s: 10.0
   shutdown_timeout_s: 2.0
   writable_by_others: refuse
+supervision:
+  reopen_after_s: 0.2
+  reopen_backoff_min_s: 0.1
+  reopen_backoff_max_s: 2.0
+  foreign_sender_hold_s: 1.0
+  fault_flag_hold_s: 1.0
+  healthy_after_ticks: 50
+  watchdog_bus_grace_s: 10.0
+  config_writable_by_others: refuse

@@ -33,7 +33,7 @@ from clutchd.bus.dbcmap import MappingConfig, MappingError, compile_plan
 from clutchd.bus.parser import ValidityParams
 from clutchd.configload import ConfigError, compose_file, load_dataclass, to_plain
 from clutchd.core.controller import ControllerParams
-from clutchd.core.schema import param
+from clutchd.core.schema import param, require
 
 PKG_PREFIX = "pkg:"  # a DBC path "pkg:NAME" is a DBC shipped inside the clutchd package
 
@@ -66,6 +66,29 @@ class StateConfig:
 
 
 @dataclass(frozen=True)
+class SupervisionConfig:
+    """Fault handling of the daemon: reopening the bus, another sender, health, fault flags."""
+
+    reopen_after_s: float = param(0.2, 0.01, 60.0, "s", "a bus failing this long (other than interface "
+                                  "down or TX queue full) is closed and reopened")
+    reopen_backoff_min_s: float = param(0.1, 0.01, 60.0, "s", "first wait before reopening a closed bus")
+    reopen_backoff_max_s: float = param(2.0, 0.01, 600.0, "s", "the wait doubles per failed reopen up to this")
+    foreign_sender_hold_s: float = param(1.0, 0.0, 3600.0, "s", "send nothing while another node sent "
+                                         "on clutchd's IDs within this")
+    fault_flag_hold_s: float = param(1.0, 0.0, 3600.0, "s", "a CCU_2.FaultFlags bit stays set this long "
+                                     "after its last fault")
+    healthy_after_ticks: int = param(50, 1, 1_000_000, "ticks", "on-time ticks after a late one before "
+                                     "the watchdog is fed again")
+    watchdog_bus_grace_s: float = param(10.0, 0.0, 3600.0, "s", "a bus outage longer than this stops "
+                                        "feeding the watchdog (systemd then restarts clutchd)")
+    config_writable_by_others: Literal["refuse", "warn"] = "refuse"
+
+    def __post_init__(self) -> None:
+        require(self.reopen_backoff_min_s <= self.reopen_backoff_max_s,
+                "supervision: reopen_backoff_min_s must be <= reopen_backoff_max_s")
+
+
+@dataclass(frozen=True)
 class Config:
     can: dict[str, Any] = field(default_factory=_default_can)
     dbc: DbcConfig = field(default_factory=DbcConfig)
@@ -74,6 +97,7 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     control: ControllerParams = field(default_factory=ControllerParams)
     state: StateConfig = field(default_factory=StateConfig)
+    supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
     source: str = field(default="<defaults>", compare=False)
 
 

@@ -84,11 +84,19 @@ def tracking_rms_nm(a: Aligned, engagements: range) -> float:
 
 
 def end_of_engagement(a: Aligned, n: int) -> int:
-    """Index of the last tick of engagement ``n`` (1-based)."""
-    idx = np.flatnonzero((a.engagement == n) & (a.mode_req == MODE_SLIP))
-    if idx.size == 0:
-        raise ValueError(f"the run has no engagement {n} (it has {int(a.engagement.max())})")
-    return int(idx[-1])
+    """Index of the last tick of engagement ``n`` (1-based): the end of the slip request
+    during which the truth's engagement count reached ``n``.
+
+    The truth counts an engagement once the clutch carries torque, so the first ticks
+    of the next request still carry the old count: take the end of the request run,
+    not the last tick with that count.
+    """
+    slip = (a.mode_req == MODE_SLIP).astype(np.int8)
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], slip, [0]))))
+    for start, stop in zip(edges[::2], edges[1::2]):
+        if a.engagement[stop - 1] == n and a.engagement[start] < n:
+            return int(stop - 1)
+    raise ValueError(f"the run has no engagement {n} (it has {engagements(a)})")
 
 
 def learned_error(a: Aligned, k: int) -> tuple[float, float]:

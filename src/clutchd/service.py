@@ -18,21 +18,35 @@ One tick, in a fixed order (openpilot ``Controls.step``):
 The loop never blocks on I/O: reception is an ``add_reader``/Notifier callback
 that only updates the store, sends are non-blocking, and the state file is
 written in an executor thread.
+
+Faults (``supervision`` section): the bus is a ``BusLink`` (bus/transport.py)
+that counts every send/receive error and error frame, stops sending while the
+controller is bus-off, and closes and reopens a failing bus with bounded
+backoff; inputs lost meanwhile go stale and the core falls back. A frame from
+another node on clutchd's own IDs (two controllers on one bus) silences clutchd
+for ``foreign_sender_hold_s`` after the last one. Every fault is counted, shown
+in STATUS and raises a bit of ``CCU_2.FaultFlags`` for ``fault_flag_hold_s``:
+bit 0 bus (link errors, error frames, reopening, another sender), bit 1 input
+or timing (rejected or lost frames, clamped requests, late ticks). The watchdog
+is fed only after ``healthy_after_ticks`` on-time ticks in a row and while the
+bus has not been out longer than ``watchdog_bus_grace_s``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import signal
 from dataclasses import dataclass
 from pathlib import Path
 
 import can
 
+from clutchd import config as config_mod
 from clutchd import persist
 from clutchd.bus.dbcmap import Plan
-from clutchd.bus.transport import Receiver, Transmitter
+from clutchd.bus.transport import LINK_UP, BusLink, Opener, Receiver, Transmitter
 from clutchd.clock import Clock
 from clutchd.config import Config
 from clutchd.core.learned import LearnedState
@@ -45,25 +59,54 @@ log = logging.getLogger("clutchd")
 
 _MODE_NAMES = {0: "open", 1: "torque", 2: "locked", 3: "fallback"}
 
+FAULT_FLAG_BUS = 1     # CCU_2.FaultFlags bit 0
+FAULT_FLAG_DATA = 2    # CCU_2.FaultFlags bit 1 (input or timing)
+
+
+def check_config_files(cfg: Config) -> None:
+    """Refuse (or warn about, ``supervision.config_writable_by_others``) a config or DBC
+    file that others may write: whoever can write it decides what clutchd commands."""
+    paths = [Path(cfg.source)] if Path(cfg.source).is_file() else []
+    try:
+        paths += [Path(p) for p in config_mod.resolve_dbc_paths(cfg)]
+    except config_mod.ConfigError:
+        pass  # a missing DBC is compile()'s to report
+    for path in paths:
+        problem = persist.check_permissions(path)
+        if problem is None:
+            continue
+        if cfg.supervision.config_writable_by_others == "refuse":
+            raise PermissionError(f"refusing config file: {problem}")
+        log.warning("config file: %s", problem)
+
 
 def load_learned(cfg: Config, path: Path | None) -> tuple[LearnedState | None, str | None]:
     """The learned values at start-up: from ``path`` when it holds an acceptable state.
 
-    A corrupt, mismatched or out-of-bounds file means nominal values, one line
-    saying why, and the file kept aside for inspection (never overwritten).
+    First the start-up checks of the files clutchd trusts (``check_config_files``;
+    a state file writable by others is refused or warned per
+    ``state.writable_by_others``), raising PermissionError to refuse. A corrupt,
+    truncated, wrong-version, mismatched or out-of-bounds file means nominal
+    values, one line saying why, and the file kept aside for inspection (never
+    overwritten). Temporary files of a killed save are removed.
     """
+    check_config_files(cfg)
     if path is None:
         return None, None
     problem = persist.check_permissions(path)
     if problem is not None and cfg.state.writable_by_others == "refuse":
         raise PermissionError(f"refusing state file: {problem}")
+    persist.remove_stale_temps(path)
     data, reason = persist.load_json(path)
     if data is None:
         if reason is not None:
             kept = persist.quarantine(path)
             reason += f"; kept as {kept}" if kept else ""
         return None, reason or problem
-    state, reason = LearnedState.from_dict(data, cfg.control)
+    try:
+        state, reason = LearnedState.from_dict(data, cfg.control)
+    except Exception as exc:  # noqa: BLE001 - from_dict must not raise; if it does, the file is bad
+        reason = f"corrupt learned state: {type(exc).__name__}: {exc}"
     if reason is not None:
         kept = persist.quarantine(path)
         reason = f"{path}: {reason}" + (f"; kept as {kept}" if kept else "")
@@ -73,9 +116,36 @@ def load_learned(cfg: Config, path: Path | None) -> tuple[LearnedState | None, s
 
 @dataclass
 class ServiceCounters:
-    error_frames: int = 0
     saves: int = 0
     save_failed: int = 0
+    late_ticks: int = 0          # wake-ups after the next tick was due (each skipped >= 1)
+    foreign_episodes: int = 0
+
+
+class FaultFlags:
+    """``CCU_2.FaultFlags``: a bit is set while its last fault is less than ``hold_s`` old.
+
+    A fault is a growing event count or a degraded state, so a one-tick fault is
+    still on the bus for ``hold_s`` (in frames sent after it, if none could go out
+    during it).
+    """
+
+    def __init__(self, hold_s: float) -> None:
+        self._hold_s = hold_s
+        self._bus_events = 0
+        self._data_events = 0
+        self._bus_until_s = -math.inf
+        self._data_until_s = -math.inf
+
+    def update(self, t_s: float, bus_events: int, bus_degraded: bool, data_events: int) -> int:
+        if bus_events != self._bus_events or bus_degraded:
+            self._bus_events = bus_events
+            self._bus_until_s = t_s + self._hold_s
+        if data_events != self._data_events:
+            self._data_events = data_events
+            self._data_until_s = t_s + self._hold_s
+        return ((FAULT_FLAG_BUS if t_s < self._bus_until_s else 0)
+                | (FAULT_FLAG_DATA if t_s < self._data_until_s else 0))
 
 
 class Service:
@@ -83,9 +153,11 @@ class Service:
 
     def __init__(self, cfg: Config, plan: Plan, bus: can.BusABC, clock: Clock,
                  state_path: Path | None = None, learned: LearnedState | None = None,
-                 notify: SdNotify | None = None, rx_mode: str | None = None):
+                 notify: SdNotify | None = None, rx_mode: str | None = None,
+                 opener: Opener | None = None):
+        """``opener`` opens a fresh bus when the link reopens; default: the way ``bus`` was
+        opened (``transport.open_bus``), else the receiver restarts on the same bus."""
         self.cfg = cfg
-        self.bus = bus
         self.clock = clock
         self.state_path = state_path
         self.dt_s = cfg.loop.period_s
@@ -93,9 +165,12 @@ class Service:
         self.parser = self.pipeline.parser
         self.controller = self.pipeline.controller
         self.inputs = self.pipeline.inputs
-        self.receiver = Receiver(bus, self._on_frame, mode=rx_mode or cfg.loop.rx_mode,
-                                 clock=clock.now, on_error=self._on_rx_error)
-        self.sender = Transmitter(bus, plan.tx_keys, clock=clock.now)
+        sup = cfg.supervision
+        self.link = BusLink(bus, self._on_frame, plan.tx_keys, mode=rx_mode or cfg.loop.rx_mode,
+                            clock=clock.now, opener=opener, filters=self.parser.filters(own_ids=True),
+                            reopen_after_s=sup.reopen_after_s, backoff_min_s=sup.reopen_backoff_min_s,
+                            backoff_max_s=sup.reopen_backoff_max_s)
+        self.fault_flags = FaultFlags(sup.fault_flag_hold_s)
         self.stats = LoopStats(cfg.loop.lateness_window)
         self.counters = ServiceCounters()
         self.notify = notify or SdNotify("")
@@ -108,29 +183,44 @@ class Service:
         self._next_watchdog_s = 0.0
         self._watchdog_interval_s = self.notify.watchdog_usec() / 2e6
         self.tick_hooks: list = []
-        self._send_fail_streak = 0
-        self._late_streak = 0
+        self._on_time_ticks = 0
+        self._t_s = 0.0
+        self._silent = False
+
+    # the link's current bus and its receiving and sending ends
+    @property
+    def bus(self) -> can.BusABC | None:
+        return self.link.bus
+
+    @property
+    def receiver(self) -> Receiver:
+        return self.link.receiver
+
+    @property
+    def sender(self) -> Transmitter:
+        return self.link.transmitter
 
     # -- receive path: only updates the latest-value store -------------------------------
     def _on_frame(self, t_s: float, arbitration_id: int, data: bytes, is_error_frame: bool) -> None:
-        if is_error_frame:
-            self.counters.error_frames += 1
-            return
         self.pipeline.update(t_s, arbitration_id, data)
-
-    def _on_rx_error(self, exc: BaseException) -> None:
-        log.error("CAN receive failed: %s: %s", type(exc).__name__, exc)
 
     # -- one tick ---------------------------------------------------------------------------
     def tick(self, t_s: float, k: int) -> None:
+        self._t_s = t_s
+        link, parser = self.link, self.parser
         # 1. sample  2. control  3. gate
-        if self.receiver.mode == "poll":
-            self.receiver.drain()
+        link.begin_tick(t_s)
         out = self.pipeline.step(t_s)
+        silent = self._other_sender(t_s)
+        out.fault_flags = self.fault_flags.update(
+            t_s, link.fault_events() + parser.foreign_sender, link.state != LINK_UP or silent,
+            parser.rejected + parser.counter_jumps + parser.request_abs + parser.request_rate
+            + self.stats.skipped)
         # 4. publish
-        sent_all = self._send(self.pipeline.packer.pack_fast(out))
+        sent_all = self._send(self.pipeline.packer.pack_fast(out), silent)
         if k % self.cfg.loop.ccu3_every == 0:
-            sent_all &= self._send(self.pipeline.packer.pack_slow(out))
+            sent_all &= self._send(self.pipeline.packer.pack_slow(out), silent)
+        link.end_tick(t_s)
         self.last_outputs = out
         for hook in self.tick_hooks:
             hook(t_s, self.inputs, out)
@@ -138,28 +228,60 @@ class Service:
             self.ready = True
             self.notify.notify("READY=1")
 
-    def _send(self, frames: list[tuple[int, bytes]]) -> bool:
+    def _other_sender(self, t_s: float) -> bool:
+        """True while another node sent on clutchd's IDs within ``foreign_sender_hold_s``."""
+        hold_s = self.cfg.supervision.foreign_sender_hold_s
+        silent = t_s - self.parser.foreign_t_s <= hold_s
+        if silent and not self._silent:
+            self.counters.foreign_episodes += 1
+            log.error("another node sends on clutchd's IDs: not sending until %.1f s after its "
+                      "last frame", hold_s)
+        elif self._silent and not silent:
+            log.warning("no other sender on clutchd's IDs for %.1f s: sending again", hold_s)
+        self._silent = silent
+        return silent
+
+    def _send(self, frames: list[tuple[int, bytes]], silent: bool) -> bool:
         ok = True
+        link = self.link
         for arbitration_id, data in frames:
-            if self.sender.send(arbitration_id, data):
-                self._send_fail_streak = 0
-            else:
+            if silent:
+                link.suppress()
                 ok = False
-                self._send_fail_streak += 1
+            elif not link.send(arbitration_id, data):
+                ok = False
         return ok
 
+    @property
+    def on_time_ticks(self) -> int:
+        """On-time ticks in a row (0 after a late or overrunning tick)."""
+        return self._on_time_ticks
+
     def healthy(self) -> bool:
-        """Feed the watchdog only when ticks are on time and frames go out."""
-        return self.ready and self._send_fail_streak == 0 and self._late_streak == 0
+        """Feed the watchdog only after ``healthy_after_ticks`` on-time ticks in a row and while
+        the bus has not been out longer than ``watchdog_bus_grace_s`` (bus faults shorter than
+        that are clutchd's to handle: counted, reopened, shown)."""
+        sup = self.cfg.supervision
+        return (self.ready and self._on_time_ticks >= sup.healthy_after_ticks
+                and self.link.outage_s(self._t_s) <= sup.watchdog_bus_grace_s)
 
     def status_line(self) -> str:
         s = self.stats.summary()
         mode = _MODE_NAMES.get(self.last_outputs.ctrl_mode if self.last_outputs else CTRL_FALLBACK)
+        link, parser = self.link, self.parser
+        flags = self.last_outputs.fault_flags if self.last_outputs else 0
         return (f"ticks={s['ticks']} skipped={s['skipped']} late_p99={s['p99_ms']:.2f}ms "
                 f"late_max={s['max_ms']:.2f}ms mode={mode} "
                 f"inputs={'valid' if self.inputs.measurements_valid else 'INVALID'} "
                 f"request={'valid' if self.inputs.request_valid else 'LOST'} "
-                f"send_failed={self.sender.send_errors} rx_errors={self.receiver.recv_errors}")
+                f"send_failed={link.send_errors} rx_errors={link.recv_errors} "
+                f"bus={link.state} bus_faults={link.faults} recovered={link.recoveries} "
+                f"reopens={link.reopens} open_failed={link.open_failed} enobufs={link.enobufs} "
+                f"netdown={link.netdown} error_frames={link.error_frames} bus_off={link.bus_off} "
+                f"not_sent={link.tx_suppressed} other_sender={parser.foreign_sender} "
+                f"rejected={parser.rejected} counter_jumps={parser.counter_jumps} "
+                f"clamped={parser.request_abs + parser.request_rate} "
+                f"late_ticks={self.counters.late_ticks} fault_flags={flags}")
 
     # -- persistence ------------------------------------------------------------------------
     def _save_in_background(self) -> None:
@@ -192,29 +314,36 @@ class Service:
     async def main_loop(self) -> None:
         dt = self.dt_s
         t0 = self.clock.now()
-        self._late_streak = 0
+        self._on_time_ticks = 0
         self._next_save_s = t0 + self.cfg.state.save_interval_s
         self._next_status_s = t0
         self._next_watchdog_s = t0
         k = 0
+        healthy_after = self.cfg.supervision.healthy_after_ticks
         while not self.stop_event.is_set():
             scheduled = t0 + k * dt
             await self.clock.sleep_until(scheduled)
             now = self.clock.now()
             lateness = now - scheduled
             # A tick that wakes after the next one was due is late: skip to the current
-            # slot (counted), never burst-replay the missed ones.
+            # slot (counted), never burst-replay the missed ones; the watchdog waits for
+            # ``healthy_after_ticks`` on-time ticks again.
             skipped = int(lateness // dt)
             if skipped:
+                self.counters.late_ticks += 1
+                if self._on_time_ticks >= healthy_after:  # log once per unhealthy spell
+                    log.warning("tick %.1f ms late: %d ticks skipped", lateness * 1e3, skipped)
                 k += skipped
                 scheduled = t0 + k * dt
                 lateness = now - scheduled
-                self._late_streak += 1
+                self._on_time_ticks = 0
             else:
-                self._late_streak = 0
+                self._on_time_ticks += 1
             self.stats.record(lateness, skipped)
             self.tick(scheduled, k)
             k += 1
+            if self.clock.now() - scheduled >= dt:
+                self._on_time_ticks = 0       # this tick overran its period: not healthy either
             self._account(now)
 
     def _account(self, now: float) -> None:
@@ -249,7 +378,7 @@ class Service:
                 installed.append(sig)
             except (RuntimeError, ValueError):
                 pass  # not the main thread (tests): the caller stops us with request_stop()
-        self.receiver.start(loop)
+        self.link.start(loop)
         self._next_status_s = self.clock.now()
         try:
             await self.main_loop()
@@ -257,7 +386,7 @@ class Service:
             self.notify.notify("STOPPING=1")
             for sig in installed:
                 loop.remove_signal_handler(sig)
-            self.receiver.stop()
+            self.link.stop()
             if self._save_task is not None:
                 await asyncio.wait([self._save_task], timeout=self.cfg.state.shutdown_timeout_s)
             try:

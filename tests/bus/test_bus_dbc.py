@@ -44,7 +44,8 @@ BUS_MD = {
         "EstEngTorque": ("Nm", -3276.8, 3276.7, 0.1),
         "SlipEngaged": (None, 0, 1, 1),
         "AdaptActive": (None, 0, 1, 1),
-        "EngagementCount": (None, 0, 65535, 1)}),
+        "EngagementCount": (None, 0, 65535, 1),
+        "FaultFlags": (None, 0, 3, 1)}),   # clutchd's addition in CCU_2's free bits 50-51
     "CCU_3": (0x220, "CCU", 100, {
         "SlopeGain": (None, 0, 6.5535, 0.0001),
         "ParallelShift": ("bar", -32.768, 32.767, 0.001),
@@ -56,6 +57,7 @@ VALUE_TABLES = {
     "GearActual": {0, 1, 2, 3, 4, 5, 6, 7, 8, 15},
     "ClutchModeReq": {0, 1, 2},
     "CtrlMode": {0, 1, 2, 3},
+    "FaultFlags": {0, 1, 2, 3},
 }
 
 

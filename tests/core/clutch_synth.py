@@ -3,7 +3,7 @@
 Nothing here uses clutchd's observer, maps or actuator model, so estimator and
 truth cannot agree by construction. The rig is
 
-    p_t (held per 10 ms tick) -> dead time -> first-order lag -> p_act
+    p_t (held per 10 ms tick) -> dead time -> valve play h (optional) -> first-order lag -> p_act
     T_c = alpha * f_true(p_act - beta) * sign(w_e - w_m)      (true TPTM, own interpolation)
     J_e dw_e/dt = T_e - T_c                                     (engine inertia, Euler substeps)
     T_e: an idle-speed PI controller acting continuously; T_e and w_e are sampled
@@ -52,8 +52,10 @@ class EngineClutchRig:
     """Engine at idle slipping against a motor at constant speed, clutch from the true map."""
 
     def __init__(self, delay_s: float = 0.02, lag_s: float = 0.06, substeps: int = 10,
-                 w_m_rad_s: float = 0.0, kp: float = 3.0, ki: float = 40.0) -> None:
+                 w_m_rad_s: float = 0.0, kp: float = 3.0, ki: float = 40.0, play_bar: float = 0.0) -> None:
         self.h = DT_S / substeps
+        self.half_play = 0.5 * play_bar
+        self.valve = 0.0
         self.substeps = substeps
         self.delay = deque([0.0] * round(delay_s / self.h))
         self.lag_decay = math.exp(-self.h / lag_s)
@@ -75,7 +77,9 @@ class EngineClutchRig:
         for _ in range(self.substeps):
             self.delay.append(p_t_bar)
             delayed = self.delay.popleft()
-            self.p_act = delayed + (self.p_act - delayed) * self.lag_decay
+            # play: the valve follows the command only beyond +-h/2 (h/2 below it rising, above it falling)
+            self.valve = min(max(self.valve, delayed - self.half_play), delayed + self.half_play)
+            self.p_act = self.valve + (self.p_act - self.valve) * self.lag_decay
             sign = 1.0 if self.w_e >= self.w_m else -1.0
             self.t_c = alpha * true_shape_nm(self.p_act - beta) * sign
             err = IDLE_RAD_S - self.w_e

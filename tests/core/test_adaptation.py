@@ -8,10 +8,10 @@ only the sampled engine torque (with 2 Nm noise) and the quantized engine speed.
 import math
 
 import pytest
-from clutch_synth import PROFILE_A, PROFILE_B, Pipeline, ramp_profile, run_engagements
+from clutch_synth import PROFILE_A, PROFILE_B, EngineClutchRig, Pipeline, ramp_profile, run_engagements
 
 from clutchd.core.slip import SlipParams
-from clutchd.core.tptm import RlsParams, TptmParams
+from clutchd.core.tptm import ActuatorModel, RlsParams, TptmParams
 
 TPTM = TptmParams()
 TORQUE_NOISE_NM = 2.0
@@ -111,3 +111,42 @@ def test_innovation_is_kept_for_inspection():
     run_engagements(pipeline, [(1.2, 0.1)], [PROFILE_A], seed=0, torque_noise_nm=2.0)
     rls = pipeline.adaptation.rls
     assert math.isfinite(rls.innovation_nm) and rls.s_nm2 > TPTM.rls.r_nm2
+
+
+def test_both_methods_learn_the_rising_branch_chain_through_the_valve_play():
+    """A valve with 0.15 bar of play; each hold creeps down by 0.1 bar (inside the play), then a release.
+
+    The learned beta is the shift of the whole target -> torque chain on the rising branch
+    (method.md 3): the touch point plus half the play. The creep (the valve does not move)
+    and the release (falling branch, h more pressure) are aligned by the adapters' play model.
+    """
+    play_bar = 0.15
+    params = TptmParams(actuator_play_bar=(play_bar, play_bar))
+    creep = [3.0 - 0.1 * (k + 1) / 100 for k in range(100)]
+    release = [2.9 * (1.0 - (k + 1) / 30) for k in range(30)]
+    profile = [0.8 + 2.2 * (k + 1) / 80 for k in range(80)] + creep + release + [0.0] * 40
+    touch_point_shift = (1.1, 0.05)
+    chain = (touch_point_shift[0], touch_point_shift[1] + play_bar / 2)
+    results = run_engagements(Pipeline.build(params), [touch_point_shift] * 12, [profile] * 12, seed=7,
+                              torque_noise_nm=TORQUE_NOISE_NM, rig=EngineClutchRig(play_bar=play_bar))
+    for method in ("independent", "rls"):
+        alpha_err, beta_err = errors(getattr(results[-1], method), chain)
+        assert alpha_err <= 0.02 and beta_err <= 0.03, (method, getattr(results[-1], method), chain)
+
+
+def test_actuator_model_play_rising_inside_falling_and_oil_temperature():
+    """A[p_t]: settled rising branch = the command; a dip inside the play moves nothing; falling = command + h."""
+    model = ActuatorModel(0.02, 0.06, (20.0, 80.0), (0.2, 0.1), 0.01)
+    settle = 200
+
+    def hold(p_t_bar: float, oil_temp_degc: float = 50.0) -> float:
+        for _ in range(settle):
+            out = model.step(p_t_bar, oil_temp_degc)
+        return out
+
+    assert hold(3.0) == pytest.approx(3.0, abs=1e-9)            # rising: beta carries the plant's h/2
+    assert hold(2.95) == pytest.approx(3.0, abs=1e-9)           # 0.05 bar down: inside h = 0.15 bar at 50 degC
+    assert hold(2.0) == pytest.approx(2.0 + 0.15, abs=1e-9)     # falling branch: h above the command
+    assert hold(2.0, math.nan) == pytest.approx(2.15, abs=1e-9)  # no temperature: the last width is kept
+    hold(3.0, 80.0)
+    assert hold(2.0, 80.0) == pytest.approx(2.0 + 0.1, abs=1e-9)  # warm oil, narrower play

@@ -18,6 +18,7 @@ import subprocess
 
 import can
 import pytest
+import vcan_hil
 
 VCAN_CHANNEL = "vcan0"
 IN_VM_VARIABLE = "CLUTCHD_IN_VCAN_VM"
@@ -85,3 +86,17 @@ def can_tool():
             process.kill()
         process.wait()
 
+
+
+# Two-process sessions (clutchd run + clutchd sim on vcan0, real time, ~50 s each), shared by
+# the tests that assert on them: each runs once per pytest session, when first needed.
+@pytest.fixture(scope="session")
+def hil_baseline(tmp_path_factory):
+    """The session with nothing else on the bus; candump -l records all of it."""
+    return vcan_hil.run_two_process(tmp_path_factory.mktemp("baseline"), candump=True)
+
+
+@pytest.fixture(scope="session")
+def hil_flood(tmp_path_factory):
+    """The same session while cangen floods vcan0 with unrelated IDs at full rate."""
+    return vcan_hil.run_two_process(tmp_path_factory.mktemp("flood"), flood=True)

@@ -6,17 +6,15 @@ candump logs and canplayer replays round-trip through python-can's log reader.
 """
 
 import collections
-import os
 import random
-import select
 import signal
 import socket
 import struct
 import subprocess
-import time
 
 import can
 import pytest
+from vcan_hil import candump_log_line, wait_for_output
 
 pytestmark = pytest.mark.vcan
 
@@ -91,19 +89,6 @@ def send_and_receive(tx, rx, frames):
                 return received
             received.append(msg)
     return received
-
-
-def wait_for_output(stream, needle, timeout_s=PROCESS_TIMEOUT_S):
-    """Read an unbuffered binary pipe until needle appears; fails on EOF or timeout."""
-    deadline = time.monotonic() + timeout_s
-    seen = b""
-    while needle not in seen:
-        remaining = deadline - time.monotonic()
-        ready, _, _ = select.select([stream], [], [], max(remaining, 0))
-        chunk = os.read(stream.fileno(), 4096) if ready else b""
-        if not chunk:
-            pytest.fail(f"no {needle!r} within {timeout_s} s (EOF or timeout); got {seen!r}")
-        seen += chunk
 
 
 def test_ten_thousand_frames_arrive_once_and_in_order(open_bus):
@@ -229,7 +214,7 @@ def test_candump_log_reads_back_identical_with_canutils_log_reader(open_bus, can
     candump = can_tool(["candump", "-l", "-n", str(len(frames)), CHANNEL],
                        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     # candump binds its socket before it announces the log file.
-    wait_for_output(candump.stderr, b"Enabling Logfile")
+    wait_for_output(candump.stderr, b"Enabling Logfile", PROCESS_TIMEOUT_S)
 
     received = send_and_receive(tx, rx, frames)
     assert candump.wait(timeout=PROCESS_TIMEOUT_S) == 0  # exits after -n frames
@@ -244,13 +229,6 @@ def test_candump_log_reads_back_identical_with_canutils_log_reader(open_bus, can
 
 
 REPLAY_SPACING_S = 0.001
-
-
-def candump_log_line(timestamp_s, log_channel, msg):
-    """One line of a `candump -l` log, e.g. '(1700000000.001000) can0 123#11223344'."""
-    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
-    data = f"R{msg.dlc or ''}" if msg.is_remote_frame else msg.data.hex().upper()
-    return f"({timestamp_s:.6f}) {log_channel} {ident}#{data}\n"
 
 
 def test_canplayer_replays_a_candump_log_onto_vcan0(open_bus, can_tool, tmp_path):

@@ -164,6 +164,7 @@ class OutputsMapping:
     slip_engaged: OutputMap = OutputMap("CCU_2.SlipEngaged")
     adapt_active: OutputMap = OutputMap("CCU_2.AdaptActive")
     engagement_count: OutputMap = OutputMap("CCU_2.EngagementCount", overflow="wrap")
+    fault_flags: OutputMap = OutputMap("CCU_2.FaultFlags")
     slope_gain: OutputMap = OutputMap("CCU_3.SlopeGain")
     parallel_shift: OutputMap = OutputMap("CCU_3.ParallelShift", unit="bar")
     torque_constant: OutputMap = OutputMap("CCU_3.TorqueConstant")

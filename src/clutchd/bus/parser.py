@@ -25,6 +25,17 @@ timeout`` with timeout = ``mapping.frames.<F>.timeout_s`` or
 ``timeout_periods`` x GenMsgCycleTime. ``measurements_valid``: every required
 measurement input is finite; ``request_valid``: every required request input
 (HCU_1) is finite.
+
+Plausibility of the torque request, in ``snapshot``: a request beyond
+``request_torque_abs_max_nm`` is clamped to it (``request_abs``), and its
+magnitude may rise by at most ``request_torque_rise_nm_s`` x the time since the
+previous sample (``request_rate``); a missing request (NaN) passes as NaN and the
+next one starts afresh (the feedforward's own rate limit shapes the pressure).
+
+A frame on one of clutchd's own IDs (``plan.tx_keys``, unless also mapped as an
+input) was sent by another node: the transport drops our own echoes. It is
+counted (``foreign_sender``) and its time kept (``foreign_t_s``), so that the
+shell can stop sending: two controllers on one bus.
 """
 
 from __future__ import annotations
@@ -59,6 +70,10 @@ class ValidityParams:
     trip_level: int = param(6, 1, 100000, "counts", doc="frame invalid at or above this level")
     recover_level: int = param(0, 0, 100000, "counts", doc="valid again at or below this level")
     bucket_max: int = param(10, 1, 100000, "counts", doc="the bucket's capacity")
+    request_torque_abs_max_nm: float = param(500.0, 0.0, None, "Nm",
+                                             doc="a larger |torque request| is clamped to this")
+    request_torque_rise_nm_s: float = param(3000.0, 0.0, None, "Nm/s",
+                                            doc="fastest rise of |torque request|; faster is limited")
 
     def __post_init__(self) -> None:
         require(self.recover_level < self.trip_level <= self.bucket_max,
@@ -119,6 +134,18 @@ class InputParser:
         self._request_possible = not (unmapped & set(REQUEST_INPUTS))
         self.unknown_id = 0
         self.malformed = 0
+        rx_keys = set(self._by_key)
+        self._own_keys = frozenset(k for k in plan.tx_keys if k not in rx_keys)
+        self.foreign_sender = 0
+        self.foreign_t_s = -math.inf
+        self.rejected = 0                  # frames counted bad (dropped, or a value NaN)
+        self.counter_jumps = 0             # frames lost before the one received
+        self._req_max = validity.request_torque_abs_max_nm
+        self._req_rise = validity.request_torque_rise_nm_s
+        self._req_last = NAN               # the previous sample's (limited) request
+        self._req_t_s = NAN
+        self.request_abs = 0
+        self.request_rate = 0
 
     # ------------------------------------------------------------ per frame
 
@@ -127,7 +154,11 @@ class InputParser:
         try:
             state = self._by_key.get(arbitration_id)
             if state is None:
-                self.unknown_id += 1
+                if arbitration_id in self._own_keys:
+                    self.foreign_sender += 1
+                    self.foreign_t_s = t_s
+                else:
+                    self.unknown_id += 1
                 return
             state.received += 1
             if len(data) != state.length:
@@ -149,6 +180,7 @@ class InputParser:
                     return
                 if result == E2E_COUNTER_JUMP:
                     state.counter_jump += 1
+                    self.counter_jumps += 1
                 state.last_counter = counter
             bad = False
             for i, lo, hi in state.checked:
@@ -171,6 +203,7 @@ class InputParser:
 
     def _bad(self, state: _FrameState) -> None:
         v = self._validity
+        self.rejected += 1
         state.bucket = min(state.bucket + v.bad_frame_weight, v.bucket_max)
         if state.valid and state.bucket >= v.trip_level:
             state.valid = False
@@ -202,12 +235,32 @@ class InputParser:
             setattr(inp, attr, factor * bus_value + offset)
         for attr in self._unmapped_attrs:
             setattr(inp, attr, NAN)
+        inp.clutch_torque_req_nm = self._plausible_request(t_s, inp.clutch_torque_req_nm)
         inp.t_s = t_s
         isfinite = math.isfinite
         inp.measurements_valid = self._measurements_possible and all(
             isfinite(getattr(inp, a)) for a in self._measurement_attrs)
         inp.request_valid = self._request_possible and all(
             isfinite(getattr(inp, a)) for a in self._request_attrs)
+
+    def _plausible_request(self, t_s: float, req_nm: float) -> float:
+        """The torque request clamped to its range and its rise rate (module doc)."""
+        last, dt_s = self._req_last, t_s - self._req_t_s
+        self._req_t_s = t_s
+        if not math.isfinite(req_nm):
+            self._req_last = NAN
+            return req_nm
+        if abs(req_nm) > self._req_max:
+            self.request_abs += 1
+            req_nm = math.copysign(self._req_max, req_nm)
+        if last == last and dt_s > 0.0:
+            # |T_k| <= |T_k-1| + rate * (t_k - t_k-1)
+            allowed_nm = abs(last) + self._req_rise * dt_s
+            if abs(req_nm) > allowed_nm:
+                self.request_rate += 1
+                req_nm = math.copysign(allowed_nm, req_nm)
+        self._req_last = req_nm
+        return req_nm
 
     # ------------------------------------------------------------ reporting
 
@@ -216,6 +269,9 @@ class InputParser:
         out = {f"{s.frame.name}.{name}": getattr(s, name) for s in self._frames for name in COUNTER_NAMES}
         out["unknown_id"] = self.unknown_id
         out["malformed"] = self.malformed
+        out["foreign_sender"] = self.foreign_sender
+        out["request_abs"] = self.request_abs
+        out["request_rate"] = self.request_rate
         return out
 
     def frame_status(self, t_s: float) -> dict[str, str]:
@@ -223,11 +279,11 @@ class InputParser:
         return {s.frame.name: "invalid" if not s.valid else "ok" if _fresh(s, t_s) else "stale"
                 for s in self._frames}
 
-    def filters(self) -> list[dict[str, int | bool]]:
-        """python-can filters accepting exactly the mapped frames."""
+    def filters(self, own_ids: bool = False) -> list[dict[str, int | bool]]:
+        """python-can filters accepting exactly the mapped frames (and clutchd's own IDs)."""
         out: list[dict[str, int | bool]] = []
-        for state in self._frames:
-            key = state.frame.key
+        keys = [s.frame.key for s in self._frames] + (sorted(self._own_keys) if own_ids else [])
+        for key in keys:
             if key & EXTENDED_FLAG:
                 out.append({"can_id": key & EXTENDED_ID_MASK, "can_mask": EXTENDED_ID_MASK,
                             "extended": True})

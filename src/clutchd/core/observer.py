@@ -49,9 +49,16 @@ CUTOFF_3DB_PER_W0 = math.sqrt(math.sqrt(2.0) - 1.0)
 
 @dataclass(frozen=True)
 class ObserverParams:
-    """Clutch torque observer tuning (W8-W13) and input plausibility."""
+    """Clutch torque observer tuning (W8-W13) and input plausibility.
 
-    bandwidth_hz: float = param(2.5, 0.05, 50.0, "Hz", "w0/(2 pi), or the -3 dB cut-off, see bandwidth_kind")
+    Bandwidth: T_ec_hat lags the true torque by the filter's group delay 2/w0, the
+    price of not differentiating w_e. On the virtual vehicle's idle slip ramps
+    (30-90 Nm/s) that lag is most of the estimate error (3.6 of 3.9 Nm RMS at
+    2.5 Hz), while the engine speed noise (2 rpm, 10 ms) reaches T_ec_hat as only
+    ~J_e sigma_w sqrt(dt w0^3/4) = 0.2 Nm at 3.5 Hz; hence 3.5 Hz (2.9 Nm RMS).
+    """
+
+    bandwidth_hz: float = param(3.5, 0.05, 50.0, "Hz", "w0/(2 pi), or the -3 dB cut-off, see bandwidth_kind")
     bandwidth_kind: Literal["natural", "cutoff_3db"] = param(
         "natural", doc="natural: bandwidth_hz = w0/(2 pi); cutoff_3db: the -3 dB frequency of w0^2/(s+w0)^2")
     reinit_after_s: float = param(0.05, 0.0, 60.0, "s",

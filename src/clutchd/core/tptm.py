@@ -3,7 +3,8 @@
 Symbols and units:
 
     p_t       target piston pressure (the command)                    bar
-    p_a       actuator-model pressure: p_t through dead time + lag    bar
+    p_a       actuator-model pressure: p_t through dead time, play, lag    bar
+    h         valve play (target/actual hysteresis), nominal, by oil temperature  bar
     T_ec_hat  transmitted clutch torque estimate (observer, signed by slip)  Nm
     f_n       nominal TPTM, a monotone table, zero at and below lambda_n  Nm(bar)
     lambda_n  x-intercept of f_n (last table pressure with zero torque)   bar
@@ -12,14 +13,41 @@ Symbols and units:
 
 Time alignment (method.md 3), what clutchd does: the *model prediction* is
 passed through the same dynamics the measurement went through. T_ec_hat lags
-p_t by the actuator (dead time + first-order lag, configured in
+p_t by the actuator (dead time + valve play + first-order lag, configured in
 ``TptmParams``) and by the observer filter, so every regressor is built as
 
-    phi = F[ f_n(A[p_t] - beta) ]      A = dead time + lag on the pressure, F = observer filter
+    phi = F[ f_n(A[p_t] - beta) ]      A = dead time, play, lag on the pressure, F = observer filter
 
 i.e. the torque the observer would output if the model were true, and compared
 with T_ec_hat. The nonlinearity f_n sits between A and F, as in the plant
 (actuator acts on pressure, the observer filters torque), so no ramp bias.
+
+Departure (the play in A): method.md defines beta on the rising branch of the
+target -> actual pressure chain; the valve's play makes the actual pressure
+depend on the command's history (h/2 below the command rising, h/2 above it
+falling, unchanged inside the play). A without the play misreads every sample
+that is not on the settled rising branch: on the virtual vehicle's idle slip
+engagements the adapted p_t creeps down by ~0.1-0.15 bar during a 3 s hold
+(inside the play, so the valve does not move) and each release is a falling
+branch; both look like "more torque at less pressure" and pushed alpha_hat up by
+13-21 % and, through W28, beta_hat up by 0.02-0.09 bar after 10 engagements on a
+clutch whose TPTM did not change at all (thermal coefficients set to 0). With the
+play modelled every slip sample is aligned (``ActuatorModel``): the same run ends
+within 1 % and 0.035 bar (both methods). The width is nominal, so falling-branch samples keep an
+error of (h_true - h) f_n'.
+
+Known limit (both methods, worst for the independent one): the model is one
+(alpha, beta) per clutch state. A slipping pack heats within one engagement (the
+virtual vehicle: friction +3-7 %, touch point -0.04-0.12 bar over one 3 s idle
+hold, recovering in the rest), so the band samples of the ramp up and the alpha
+samples of the hold see different clutches. A hold is one pressure, where only
+the torque is observable; W29-W32 put all of its drift into alpha_hat. And
+where the band (beta) and hold (alpha) samples disagree, the independent fixed
+point moves along the poorly conditioned alpha-beta valley (at constant torque
+d(beta)/d(ln alpha) = f_n/f_n', ~0.5 bar in the band, ~1.6 bar at 60 Nm), which
+turns a ~10 % torque-ratio change between the two into ~+15 % alpha_hat and
+~+0.08 bar beta_hat against the instantaneous truth. The torque the feedforward
+gets at the hold stays right (alpha_hat follows it), the split does not.
 
 Two adapters run side by side on the same data; ``TptmParams.method`` selects
 which one the feedforward uses (the other is telemetry / a comparison).
@@ -203,6 +231,11 @@ class TptmParams:
     actuator_delay_s: float = param(0.02, 0.0, 1.0, "s",
                                     "alignment: dead time from p_t to the piston pressure (rounded to whole ticks)")
     actuator_lag_s: float = param(0.06, 0.0, 5.0, "s", "alignment: first-order lag from p_t to the piston pressure")
+    actuator_play_temp_degc: tuple[float, ...] = table((-20.0, 110.0), "degC",
+                                                       "alignment: oil temperatures of the valve play table")
+    actuator_play_bar: tuple[float, ...] = table((0.20, 0.05), "bar",
+                                                 "alignment: full width of the valve play (target/actual "
+                                                 "hysteresis) at those oil temperatures")
     independent: IndependentParams = IndependentParams()
     rls: RlsParams = RlsParams()
 
@@ -212,25 +245,60 @@ class TptmParams:
         require(self.torque_nm[0] == 0.0, "tptm torque_nm: must start at 0 (zero torque below lambda_n)")
         require(self.alpha_min <= 1.0 <= self.alpha_max, "alpha bounds must contain the nominal 1.0")
         require(self.beta_min_bar <= 0.0 <= self.beta_max_bar, "beta bounds must contain the nominal 0.0")
+        require_increasing("actuator_play_temp_degc", self.actuator_play_temp_degc)
+        require(len(self.actuator_play_bar) == len(self.actuator_play_temp_degc),
+                "actuator_play_bar: one width per actuator_play_temp_degc point")
+        require(all(0.0 <= h < 2.0 for h in self.actuator_play_bar), "actuator_play_bar: widths must be in [0, 2) bar")
+
+
+def interpolate_clamped(x_table: tuple[float, ...], y_table: tuple[float, ...], x: float) -> float:
+    """Piecewise-linear y(x) through the table, held at the end values outside it."""
+    if x <= x_table[0]:
+        return y_table[0]
+    if x >= x_table[-1]:
+        return y_table[-1]
+    i = bisect_right(x_table, x) - 1
+    return y_table[i] + (y_table[i + 1] - y_table[i]) * (x - x_table[i]) / (x_table[i + 1] - x_table[i])
 
 
 class ActuatorModel:
-    """A[p_t]: dead time (whole ticks) then first-order lag, exact ZOH; the alignment model."""
+    """A[p_t]: dead time (whole ticks), valve play of width h(theta_oil), first-order lag; the alignment model.
 
-    __slots__ = ("_ring", "_index", "_a", "_b", "p_bar")
+    The play (backlash) is the valve's target/actual hysteresis (W Fig. 3, 13d): the
+    valve output p_v stays put while |p_cmd - p_v| <= h/2 and is dragged along
+    beyond (p_v = p_cmd - h/2 rising, p_cmd + h/2 falling). The model's output is the
+    lag of p_v + h/2: on the settled rising branch it is the command itself, so beta
+    keeps its method.md 3 meaning (the rising-branch shift of the whole chain, the
+    plant's own h/2 included), and a hold whose p_t drifts down inside the play, a
+    release (falling branch, h more pressure than rising at the same command) and a
+    re-apply are all aligned. Without the play those samples read as "more torque at
+    less pressure" (module docstring: the bias this caused).
+    The width the adapters assume is nominal: a falling-branch sample is off by
+    (h_true - h) f_n' (about 0.5 Nm for the DESIGN range of 0.05-0.2 bar).
 
-    def __init__(self, delay_s: float, lag_s: float, dt_s: float) -> None:
+    ``h`` follows the oil temperature through a nominal table; a missing temperature
+    keeps the last width, before the first one the narrowest of the table.
+    """
+
+    __slots__ = ("_ring", "_index", "_a", "_b", "_play_temp", "_play_width", "_half_bar", "_valve_bar", "p_bar")
+
+    def __init__(self, delay_s: float, lag_s: float, play_temp_degc: tuple[float, ...],
+                 play_bar: tuple[float, ...], dt_s: float) -> None:
         self._ring = [0.0] * round(delay_s / dt_s)
         self._index = 0
         if lag_s > 0.0:
-            # d p_a/dt = (p_delayed - p_a) / tau, exact ZOH
+            # d p_a/dt = (p_v + h/2 - p_a) / tau, exact ZOH
             ad, bd = zoh(np.array([[-1.0 / lag_s]]), np.array([[1.0 / lag_s]]), dt_s)
             self._a, self._b = float(ad[0, 0]), float(bd[0, 0])
         else:
             self._a, self._b = 0.0, 1.0
+        self._play_temp = play_temp_degc
+        self._play_width = play_bar
+        self._half_bar = 0.5 * min(play_bar)
+        self._valve_bar = -self._half_bar    # p_v + h/2 = 0: released
         self.p_bar = 0.0
 
-    def step(self, p_t_bar: float) -> float:
+    def step(self, p_t_bar: float, oil_temp_degc: float = math.nan) -> float:
         ring = self._ring
         if ring:
             delayed = ring[self._index]
@@ -238,7 +306,15 @@ class ActuatorModel:
             self._index = (self._index + 1) % len(ring)
         else:
             delayed = p_t_bar
-        self.p_bar = self._a * self.p_bar + self._b * delayed
+        if math.isfinite(oil_temp_degc):
+            self._half_bar = 0.5 * interpolate_clamped(self._play_temp, self._play_width, oil_temp_degc)
+        # play: p_v is dragged along only beyond +-h/2
+        half = self._half_bar
+        if delayed - self._valve_bar > half:
+            self._valve_bar = delayed - half
+        elif self._valve_bar - delayed > half:
+            self._valve_bar = delayed + half
+        self.p_bar = self._a * self.p_bar + self._b * (self._valve_bar + half)
         return self.p_bar
 
 
@@ -431,7 +507,8 @@ class TptmAdaptation:
                  alpha: float, beta: float, lambda_bar: float, delta_bar: float, n_delta: int, m_lambda: int,
                  rls_x: tuple[float, float], rls_p: tuple[tuple[float, float], tuple[float, float]]) -> None:
         self.fn = fn
-        self.actuator = ActuatorModel(params.actuator_delay_s, params.actuator_lag_s, dt_s)
+        self.actuator = ActuatorModel(params.actuator_delay_s, params.actuator_lag_s,
+                                      params.actuator_play_temp_degc, params.actuator_play_bar, dt_s)
         self.independent = IndependentAdapter(params, fn, coeffs, dt_s, alpha, beta, lambda_bar, delta_bar,
                                               n_delta, m_lambda)
         self.rls = RlsAdapter(params, fn, coeffs, dt_s, rls_x, rls_p)
@@ -444,9 +521,9 @@ class TptmAdaptation:
         self.alpha = source.alpha
         self.beta = source.beta
 
-    def step(self, p_t_bar: float, torque_nm: float, data_ok: bool) -> None:
+    def step(self, p_t_bar: float, torque_nm: float, data_ok: bool, oil_temp_degc: float = math.nan) -> None:
         """One tick: actuator model, both adapters; ``active`` = the selected one updated."""
-        p_a = self.actuator.step(p_t_bar)
+        p_a = self.actuator.step(p_t_bar, oil_temp_degc)
         independent_active = self.independent.step(p_a, torque_nm, data_ok)
         rls_active = self.rls.step(p_a, torque_nm, data_ok)
         self.active = rls_active if self.use_rls else independent_active

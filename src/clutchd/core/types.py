@@ -93,6 +93,7 @@ class TickOutputs:
     torque_constant: float = 1.0          # l_hat as used by the observer (CCU_3.TorqueConstant)
     estimation_frozen: bool = True        # measurements invalid: estimation/adaptation held
     period_count: int = 0                 # accepted net-torque application periods
+    fault_flags: int = 0                  # CCU_2.FaultFlags, set by the shell (service.py), not the core
 
 
 OUTPUT_SIGNAL_NAMES: tuple[str, ...] = tuple(f.name for f in fields(TickOutputs))

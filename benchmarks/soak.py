@@ -1,0 +1,320 @@
+"""Soak: hours of simulated time, clutchd against the virtual vehicle with random bus faults.
+
+Runs the closed loop of ``hil`` (the real ``Service`` and ``hil.run_vehicle`` on a
+``SimClock``, as ``hil.closed_loop`` does, but without its per-tick log, which
+grows by design and would hide a leak) over the shipped scenarios (idle slip
+engagements, the drive cycle) back to back, the learned values carried from run
+to run like an ECU's, with faults of every kind of ``clutchd.bus.faulty``
+(interface down, bus-off, ENOBUFS, recv raising, bus object dying) injected at
+random instants into clutchd's bus. Prints, and checks against its goal:
+
+  * every fault recovered from (the link's fault episodes all end "up"), every
+    tick run and every command finite and within the gate's limits;
+  * the learned values (alpha, beta, l) within their bounds at every tick;
+  * no unbounded queue: clutchd's receive queue and the bus-off TX queue stay
+    small, the in-process bus never overruns;
+  * no memory growth, as slopes per simulated hour: tracemalloc in windows of
+    ``TRACE_WINDOW_S`` every ``TRACE_EVERY_S`` (tracing everything all the time makes
+    the loop 8x slower), counting what clutchd's own modules allocated during the
+    window and still hold (a leak grows with the window, a steady state does not;
+    a fault leaves a bounded step: the last exception, the dead bus's queue); and,
+    between runs (the vehicle's truth log, which grows by design, freed), the RSS,
+    the number of Python objects and of small-object blocks (``sys.getallocatedblocks``).
+
+    python benchmarks/soak.py              # 1 h simulated (a few minutes)
+    python benchmarks/soak.py --hours 24   # the full soak
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import logging
+import math
+import os
+import random
+import sys
+import time
+import tracemalloc
+from collections import Counter
+
+import numpy as np
+
+import asyncio
+import itertools
+
+from clutchd import config as config_mod
+from clutchd import hil
+from clutchd.bus import faulty
+from clutchd.bus.loopback import LoopbackBus
+from clutchd.clock import SimClock
+from clutchd.service import Service
+from clutchd.sim.ecus import VirtualVehicle, Wire
+from clutchd.sim.scenario import load_scenario
+
+SCENARIOS = ("idle-slip", "drive")
+FAULT_MEAN_INTERVAL_S = 30.0          # faults arrive as a Poisson process
+FAULT_MIN_S, FAULT_MAX_S = 0.02, 3.0  # durations log-uniform in between
+QUIET_EDGE_S = 20.0                   # no fault this close to a run's start or end
+TRACE_EVERY_S = 1200.0                # a tracemalloc window every this many simulated seconds
+TRACE_WINDOW_S = 240.0                # ... this long,
+TRACE_SAMPLES = 8                     # ... sampled this many times
+DAEMON_MODULES = ("*/clutchd/service.py", "*/clutchd/pipeline.py", "*/clutchd/loopstats.py",
+                  "*/clutchd/persist.py", "*/clutchd/bus/*", "*/clutchd/core/*")
+# goals
+DAEMON_SLOPE_MAX_KB_H = 100.0         # clutchd's own retained allocations (the RSS is ~60 MB)
+BLOCKS_SLOPE_MAX_H = 5000.0           # small-object memory blocks between runs (~64 B each)
+RSS_GROWTH_MAX_KB = 2048.0            # RSS after the last run over the highest of the first half
+OBJECTS_SLOPE_MAX_H = 1000.0          # Python objects between runs
+# clutchd drains its receive queue every tick; while a failing bus waits to be closed
+# (reopen_after_s) it may fill for that long: the goal is twice that many frames
+RX_QUEUE_GOAL_PERIODS = 2.0
+PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
+
+
+def rss_kb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * PAGE_BYTES / 1024
+
+
+def daemon_kb() -> float:
+    """kB that clutchd's own modules allocated since tracing started and still hold."""
+    gc.collect()
+    snap = tracemalloc.take_snapshot().filter_traces(
+        [tracemalloc.Filter(True, pattern) for pattern in DAEMON_MODULES])
+    return sum(s.size for s in snap.statistics("filename")) / 1024
+
+
+class TraceWindows:
+    """tracemalloc on for ``TRACE_WINDOW_S`` every ``TRACE_EVERY_S``; one slope per window."""
+
+    def __init__(self) -> None:
+        self.slopes_kb_h: list[float] = []
+        self._next_start_s = TRACE_EVERY_S / 2
+        self._samples: list[tuple[float, float]] = []
+
+    def at(self, sim_s: float) -> None:
+        if not tracemalloc.is_tracing():
+            if sim_s >= self._next_start_s:
+                tracemalloc.start()
+                self._samples = [(sim_s, 0.0)]
+            return
+        t0 = self._samples[0][0]
+        if sim_s >= t0 + len(self._samples) * TRACE_WINDOW_S / TRACE_SAMPLES:
+            self._samples.append((sim_s, daemon_kb()))
+        if len(self._samples) > TRACE_SAMPLES:
+            tracemalloc.stop()
+            h = [(t - t0) / 3600.0 for t, _ in self._samples[1:]]
+            self.slopes_kb_h.append(slope_per_hour(h, [kb for _, kb in self._samples[1:]]))
+            self._next_start_s = t0 + TRACE_EVERY_S
+
+    def stop(self) -> None:
+        if tracemalloc.is_tracing():
+            tracemalloc.stop()
+
+
+def fault_schedule(rng: random.Random, duration_s: float) -> list[tuple[str, float, float]]:
+    windows, t = [], QUIET_EDGE_S
+    while True:
+        t += rng.expovariate(1.0 / FAULT_MEAN_INTERVAL_S)
+        length = math.exp(rng.uniform(math.log(FAULT_MIN_S), math.log(FAULT_MAX_S)))
+        if t + length > duration_s - QUIET_EDGE_S:
+            return windows
+        windows.append((rng.choice(faulty.FAULT_KINDS), t, t + length))
+        t += length
+
+
+def slope_per_hour(hours: list[float], values: list[float]) -> float:
+    if len(hours) < 3:
+        return math.nan
+    return float(np.polyfit(hours, values, 1)[0])
+
+
+class Watch:
+    """Every tick of one run: the command and the learned values in bounds, the queues' sizes."""
+
+    def __init__(self, cfg, injector: faulty.FaultInjector, windows: "TraceWindows", base_s: float) -> None:
+        self.cfg, self.injector, self.windows, self.base_s = cfg, injector, windows, base_s
+        self.ticks = 0
+        self.problems: list[str] = []
+        self.extremes = {name: [math.inf, -math.inf] for name in ("alpha", "beta", "l")}
+        self.max_rx_queue = self.max_tx_queue = 0
+
+    def __call__(self, t_s: float, inp, out) -> None:
+        self.ticks += 1
+        c = self.cfg.control
+        gate, tp, net = c.gate, c.tptm, c.netorque
+        p = out.target_pressure_bar
+        if not (math.isfinite(p) and gate.p_min_bar <= p <= gate.p_max_bar):
+            self.problems.append(f"t={t_s:.2f}: command {p} outside the gate")
+        for name, value, lo, hi in (("alpha", out.slope_gain, tp.alpha_min, tp.alpha_max),
+                                    ("beta", out.parallel_shift_bar, tp.beta_min_bar, tp.beta_max_bar),
+                                    ("l", out.torque_constant, net.l_min, net.l_max)):
+            ext = self.extremes[name]
+            ext[0], ext[1] = min(ext[0], value), max(ext[1], value)
+            if not lo <= value <= hi:
+                self.problems.append(f"t={t_s:.2f}: {name} {value} outside [{lo}, {hi}]")
+        for bus in list(self.injector.buses):
+            # the loopback bus's receive deque (python-can has no API for a queue's length)
+            self.max_rx_queue = max(self.max_rx_queue, len(getattr(bus.inner, "_queue", ())))
+            self.max_tx_queue = max(self.max_tx_queue, bus.queued_frames)
+        self.windows.at(self.base_s + t_s)
+
+
+_channels = itertools.count()
+
+
+def run_once(cfg, plan, scenario, learned, schedule, duration_s: float, watch_factory):
+    """The vehicle and clutchd on one SimClock, clutchd's bus a FaultyBus running ``schedule``."""
+    clock = SimClock()
+    channel = f"soak-{next(_channels)}"
+    injector = faulty.FaultInjector(clock.now, schedule)
+    daemon_bus = faulty.FaultyBus(channel, injector=injector, preserve_timestamps=True)
+    vehicle_bus = LoopbackBus(channel)
+    vehicle = VirtualVehicle(scenario, Wire.from_dbc(config_mod.resolve_dbc_paths(cfg)))
+    service = Service(cfg, plan, daemon_bus, clock, learned=learned, rx_mode="poll")
+    watch = watch_factory(injector)
+    service.tick_hooks.append(watch)
+
+    async def vehicle_side():
+        try:
+            await hil.run_vehicle(vehicle, vehicle_bus, clock, duration_s, None, cfg.loop.period_s)
+        finally:
+            service.request_stop()
+            clock.unregister()
+
+    async def daemon_side():
+        try:
+            await service.run()
+        finally:
+            clock.unregister()
+
+    async def main():
+        clock.register()
+        clock.register()
+        await asyncio.gather(vehicle_side(), daemon_side())
+
+    try:
+        asyncio.run(main())
+    finally:
+        daemon_bus.shutdown()
+        vehicle_bus.shutdown()
+    overruns = sum(getattr(b.inner, "overruns", 0) for b in injector.buses) + vehicle_bus.overruns
+    return service, injector, watch, overruns
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hours", type=float, default=1.0, help="simulated hours (default 1)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--verbose", action="store_true", help="show clutchd's log lines for each fault")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING if args.verbose else logging.CRITICAL,
+                        format="clutchd: %(levelname)s: %(message)s")
+
+    cfg = config_mod.load()
+    plan, _ = config_mod.compile(cfg)
+    t_bounds, l_bounds = cfg.control.tptm, cfg.control.netorque
+    frames_per_s = sum(1.0 / f.cycle_time_s for f in plan.rx_frames)
+    rx_queue_goal = round(RX_QUEUE_GOAL_PERIODS * frames_per_s * cfg.supervision.reopen_after_s)
+    scenarios = [load_scenario(name) for name in SCENARIOS]
+    rng = random.Random(args.seed)
+    windows = TraceWindows()
+    wall0 = time.monotonic()
+    sim_s, learned, run_no = 0.0, None, 0
+    injected, link_totals = Counter(), Counter()
+    problems: list[str] = []
+    between_h, between_rss_kb, between_objects, between_blocks = [], [], [], []
+    extremes = {name: [math.inf, -math.inf] for name in ("alpha", "beta", "l")}
+    max_rx_queue = max_tx_queue = overruns = 0
+
+    while sim_s < args.hours * 3600.0 - 1e-6:
+        scenario = scenarios[run_no % len(scenarios)]
+        duration_s = min(scenario.duration_s, max(args.hours * 3600.0 - sim_s, 2 * QUIET_EDGE_S + 1.0))
+        schedule = fault_schedule(rng, duration_s)
+        service, injector, watch, run_overruns = run_once(
+            cfg, plan, scenario, learned, schedule, duration_s,
+            lambda inj, base=sim_s: Watch(cfg, inj, windows, base))
+        link = service.link
+        n_expected = round(duration_s / cfg.loop.period_s)
+        if abs(watch.ticks - n_expected) > 2:
+            problems.append(f"run {run_no}: {watch.ticks} ticks, expected {n_expected}")
+        problems += [f"run {run_no}: {p}" for p in watch.problems[:3]]
+        learned = service.controller.learned_state()
+        if learned.problem(cfg.control) is not None:
+            problems.append(f"run {run_no}: {learned.problem(cfg.control)}")
+        if link.faults != link.recoveries or link.state != "up":
+            problems.append(f"run {run_no}: {link.faults} fault episodes, {link.recoveries} recovered, "
+                            f"link {link.state}")
+        if injector.effects["tx_released_stale"]:
+            problems.append(f"run {run_no}: {injector.effects['tx_released_stale']} stale frames sent "
+                            f"at a bus-off restart")
+        for name in extremes:
+            extremes[name] = [min(extremes[name][0], watch.extremes[name][0]),
+                              max(extremes[name][1], watch.extremes[name][1])]
+        max_rx_queue = max(max_rx_queue, watch.max_rx_queue)
+        max_tx_queue = max(max_tx_queue, watch.max_tx_queue)
+        overruns += run_overruns
+        injected.update(injector.injected)
+        link_totals.update(link.counters())
+        sim_s += duration_s
+        run_no += 1
+        print(f"  run {run_no:3d} {scenario.name:10s} {duration_s:6.0f} s  faults {sum(injector.injected.values()):3d}"
+              f"  episodes {link.faults:3d} recovered {link.recoveries:3d}  alpha {learned.alpha:.3f} "
+              f"beta {learned.beta_bar:+.3f} l {learned.l_hat:.3f}  [{time.monotonic() - wall0:5.0f} s]",
+              flush=True)
+        del service, injector, watch, link
+        gc.collect()
+        between_h.append(sim_s / 3600.0)
+        between_rss_kb.append(rss_kb())
+        between_objects.append(len(gc.get_objects()))
+        between_blocks.append(sys.getallocatedblocks())
+
+    windows.stop()
+    wall_s = time.monotonic() - wall0
+    hours = sim_s / 3600.0
+    daemon_slope = float(np.median(windows.slopes_kb_h)) if windows.slopes_kb_h else math.nan
+    # the RSS climbs to the high-water mark of the largest run (heap fragmentation) and stays:
+    # growth is the last run's RSS over the highest of the first half of the runs
+    half = max(len(between_rss_kb) // 2, 1)
+    rss_growth_kb = between_rss_kb[-1] - max(between_rss_kb[:half])
+    rss_slope = slope_per_hour(between_h[half:], between_rss_kb[half:])
+    # the first two runs (one of each scenario) fill the caches
+    objects_slope = slope_per_hour(between_h[2:], between_objects[2:])
+    blocks_slope = slope_per_hour(between_h[2:], between_blocks[2:])
+    print(f"soak: {hours:.2f} h simulated in {wall_s:.0f} s wall ({sim_s / wall_s:.0f}x real time), "
+          f"{run_no} runs of {', '.join(SCENARIOS)}")
+    print(f"  faults injected: {sum(injected.values())} ({', '.join(f'{k}={v}' for k, v in sorted(injected.items()))})")
+    print("  link: " + ", ".join(f"{k}={link_totals[k]}" for k in (
+        "faults", "recoveries", "send_errors", "recv_errors", "error_frames", "bus_off", "closes",
+        "reopens", "open_failed", "tx_suppressed")))
+    print(f"  learned values over every tick: alpha {extremes['alpha'][0]:.3f}..{extremes['alpha'][1]:.3f} "
+          f"[{t_bounds.alpha_min}, {t_bounds.alpha_max}], beta {extremes['beta'][0]:+.3f}..{extremes['beta'][1]:+.3f} "
+          f"[{t_bounds.beta_min_bar}, {t_bounds.beta_max_bar}] bar, l {extremes['l'][0]:.3f}..{extremes['l'][1]:.3f} "
+          f"[{l_bounds.l_min}, {l_bounds.l_max}]")
+    print(f"  queues: clutchd's receive queue max {max_rx_queue} frames (goal <= {rx_queue_goal}), "
+          f"bus-off TX queue max {max_tx_queue} (frames sent stale: 0 is checked), overruns {overruns} (goal 0)")
+    slopes = ", ".join(f"{v:+.0f}" for v in windows.slopes_kb_h)
+    print(f"  memory slope, clutchd's modules (tracemalloc, {len(windows.slopes_kb_h)} windows of "
+          f"{TRACE_WINDOW_S:g} s): median {daemon_slope:+.1f} kB/h [{slopes}] (goal <= {DAEMON_SLOPE_MAX_KB_H:g})")
+    print(f"  RSS between runs: {', '.join(f'{v / 1024:.1f}' for v in between_rss_kb)} MB; growth over the "
+          f"first half's peak {rss_growth_kb:+.0f} kB (goal <= {RSS_GROWTH_MAX_KB:g}), slope over the second "
+          f"half {rss_slope:+.1f} kB/h")
+    print(f"  Python objects between runs: {', '.join(str(n) for n in between_objects)}; slope "
+          f"{objects_slope:+.0f} /h (goal <= {OBJECTS_SLOPE_MAX_H:g})")
+    print(f"  small-object blocks between runs: {', '.join(str(n) for n in between_blocks)}; slope "
+          f"{blocks_slope:+.0f} /h (goal <= {BLOCKS_SLOPE_MAX_H:g})")
+    if max_rx_queue > rx_queue_goal or overruns:
+        problems.append("a queue grew")
+    if not daemon_slope <= DAEMON_SLOPE_MAX_KB_H:
+        problems.append("clutchd's memory grows within the runs")
+    if rss_growth_kb > RSS_GROWTH_MAX_KB or objects_slope > OBJECTS_SLOPE_MAX_H or blocks_slope > BLOCKS_SLOPE_MAX_H:
+        problems.append("the process grows between runs")
+    for p in problems:
+        print(f"  FAIL: {p}")
+    print("soak: " + ("OK" if not problems else f"{len(problems)} problems"))
+    return 0 if not problems else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""Fixtures of the fault tests, and the README's fault table printed from their own figures.
+
+Each test that measures a fault records its row with ``table.record``; the rows
+are printed at the end of the run (and written as Markdown to the file named by
+``$CLUTCHD_FAULT_TABLE``, if set).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import fault_table as table  # noqa: E402
+from clutchd import config as config_mod  # noqa: E402
+from clutchd.bus.codec import load_database  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def cfg():
+    return config_mod.load()
+
+
+@pytest.fixture(scope="session")
+def plan(cfg):
+    return config_mod.compile(cfg)[0]
+
+
+@pytest.fixture(scope="session")
+def db(cfg):
+    return load_database(config_mod.resolve_dbc_paths(cfg))[0]
+
+
+def pytest_terminal_summary(terminalreporter):
+    if not table.ROWS:
+        return
+    text = table.markdown()
+    terminalreporter.write_sep("=", "clutchd fault table (from this run)")
+    terminalreporter.write_line(text)
+    out = os.environ.get("CLUTCHD_FAULT_TABLE")
+    if out:
+        Path(out).write_text(text + "\n")

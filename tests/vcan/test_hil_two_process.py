@@ -1,0 +1,130 @@
+"""Virtual HIL in real time: `clutchd run` and `clutchd sim` as two processes on a real vcan0.
+
+The in-process HIL (tests/hil) runs the same daemon and vehicle on simulated time; here they are
+separate programs on the kernel's SocketCAN, woken by their own timers, and clutchd's figures are
+taken off the bus (CCU_2 / CCU_3 as the vehicle received them) against the vehicle's truth log.
+Scenario: ``idle-slip-short``, 5 slip engagements at idle (40-80 Nm) in 45 s, from nominal values.
+
+Why the bounds are looser than in tests/hil, and what they still catch:
+  - One guest CPU carries both processes (and the VM's syscall traps), on a host shared with
+    other work: ticks are late or skipped (a skipped tick steps the discrete observer W8-W13 once
+    for 20 ms, and the vehicle's command may time out), which simulated time never does.
+  - Truth rows and clutchd's frames are paired across processes, up to one tick (10 ms) apart:
+    0.5 Nm on the steepest ramp (80 Nm in 1.5 s).
+  - 5 engagements from nominal, not the converged part of a long run: the adapters are still
+    moving. The nominal map alone is 13.7 Nm RMS off the truth at these torques, so a run whose
+    adaptation or feedforward does not work fails the tracking and learned-map bounds.
+"""
+
+import numpy as np
+import pytest
+
+import vcan_hil
+from clutchd import metrics
+
+pytestmark = pytest.mark.vcan
+
+ENGAGEMENTS = 5
+# W paper V-B: 6.5278 Nm RMS over ~400 s of slip engagements (tests/hil asks 4.0 Nm on
+# simulated time); in real time on one shared CPU, clutchd must still match the paper.
+ESTIMATE_RMS_MAX_NM = 6.5
+# W paper Table I: 10.21 Nm over the first 3 engagements from nominal, 3.745 Nm once converged
+# (tests/hil asks 3.0 Nm for converged ones). Over the first 5: at most 6 Nm, i.e. less than
+# half the error of the nominal map.
+TRACKING_RMS_MAX_NM = 6.0
+# The learned map's torque error at the held torques, after engagement 5, is at most this
+# fraction of the nominal map's at the start (both against the truth of that moment).
+MAP_ERROR_MAX_FRACTION = 0.5
+
+
+def figures(run):
+    s = run.session()
+    a = s.aligned
+    torques = vcan_hil.hold_torques_nm(a, range(1, ENGAGEMENTS + 1))
+    k_end = metrics.end_of_engagement(a, ENGAGEMENTS)
+    out = {
+        "session": s,
+        "estimate_rms_nm": metrics.estimate_rms_nm(a),
+        "tracking_rms_nm": metrics.tracking_rms_nm(a, range(1, ENGAGEMENTS + 1)),
+        "map_error_start_nm": vcan_hil.tptm_torque_error_nm(1.0, 0.0, a.alpha_true[0], a.beta_true[0], torques),
+        "map_error_end_nm": vcan_hil.tptm_torque_error_nm(a.alpha_hat[k_end], a.beta_hat[k_end],
+                                                          a.alpha_true[k_end], a.beta_true[k_end], torques),
+        "alpha_error_start": a.alpha_hat[0] / a.alpha_true[0] - 1.0,
+        "beta_error_start_bar": a.beta_hat[0] - a.beta_true[0],
+        "alpha_error_end": a.alpha_hat[k_end] / a.alpha_true[k_end] - 1.0,
+        "beta_error_end_bar": a.beta_hat[k_end] - a.beta_true[k_end],
+    }
+    print(f"\n[{run.dir.name}] {run.session_s:.1f} s, clutchd ticks {s.ticks} skipped {s.skipped} "
+          f"({s.skipped / (s.ticks + s.skipped):.1%}), late p99 {s.late_p99_ms:.2f} ms max {s.late_max_ms:.2f} ms; "
+          f"vehicle: {run.sim_counters['cmd_frames']} CCU_1, {run.sim_counters['cmd_timeouts']} command timeouts, "
+          f"{metrics.engagements(a)} engagements")
+    print(f"[{run.dir.name}] estimate RMS {out['estimate_rms_nm']:.2f} Nm (bound {ESTIMATE_RMS_MAX_NM}), "
+          f"tracking RMS engagements 1-{ENGAGEMENTS} {out['tracking_rms_nm']:.2f} Nm (bound {TRACKING_RMS_MAX_NM}), "
+          f"learned map error {out['map_error_start_nm']:.2f} -> {out['map_error_end_nm']:.2f} Nm; "
+          f"alpha error {out['alpha_error_start']:+.1%} -> {out['alpha_error_end']:+.1%}, "
+          f"beta error {out['beta_error_start_bar']:+.3f} -> {out['beta_error_end_bar']:+.3f} bar")
+    return out
+
+
+@pytest.fixture(scope="module")
+def baseline(hil_baseline):
+    return figures(hil_baseline)
+
+
+@pytest.fixture(scope="module")
+def flooded(hil_flood):
+    return figures(hil_flood)
+
+
+def assert_control_quality(f):
+    a = f["session"].aligned
+    # the truth counts exactly the scenario's engagements when the clutch follows the requests
+    # (a clutch opened in a hold by the actuator's fail-safe would count as one more)
+    assert metrics.engagements(a) == ENGAGEMENTS
+    assert f["estimate_rms_nm"] <= ESTIMATE_RMS_MAX_NM
+    assert f["tracking_rms_nm"] <= TRACKING_RMS_MAX_NM
+    assert f["map_error_end_nm"] <= MAP_ERROR_MAX_FRACTION * f["map_error_start_nm"]
+
+
+def test_two_process_hil_meets_the_control_figures(baseline):
+    assert_control_quality(baseline)
+
+
+def test_estimates_on_the_bus_are_finite(baseline):
+    assert np.all(np.isfinite(baseline["session"].est_nm))
+
+
+# Flood (vcan_hil.FLOOD_PACE): at least the full load of a 500 kbit/s bus, about 4000 frames/s
+# of 8 bytes (clutchd's bitrate, systemd/80-can0.network); the flooders aim at twice that.
+FLOOD_MIN_FRAMES_PER_S = 4000.0
+# Skipped ticks under the flood, beyond those of the same session without it (share of ticks).
+# With kernel filters clutchd never wakes for a flood frame; the flood still costs the VM's one
+# CPU its frame writes (each a trapped syscall), and the busier VM is stalled more by the host:
+# 0-9 points more measured over 4 pairs of sessions on a busy 2-CPU host (the sessions alone
+# skip 4-14 %). Were the flood to reach clutchd's socket, receiving it would cost ~180 us a frame
+# in the VM (benchmarks/bench_vcan.py): at the flood's >= 4000 frames/s, most of the CPU.
+FLOOD_EXTRA_SKIPPED_MAX = 0.10
+
+
+def test_kernel_filters_keep_the_flood_out_of_clutchd(hil_flood):
+    rate = hil_flood.flood_frames / hil_flood.session_s
+    print(f"\nflood {hil_flood.flood_frames} frames in {hil_flood.session_s:.1f} s ({rate:.0f}/s); "
+          f"clutchd's {hil_flood.filters_on_inputs} filters passed {hil_flood.filter_matches} frames, "
+          f"the vehicle sent {hil_flood.inputs_sent} on those IDs")
+    assert rate >= FLOOD_MIN_FRAMES_PER_S
+    assert hil_flood.filters_on_inputs == len(vcan_hil.INPUT_IDS)
+    # exactly the vehicle's frames on clutchd's IDs reached clutchd's socket, not one flood frame
+    assert hil_flood.filter_matches == hil_flood.inputs_sent
+
+
+def test_flood_keeps_the_tick_budget(baseline, flooded):
+    def skipped_share(s):
+        return s.skipped / (s.ticks + s.skipped)
+
+    base, flood = skipped_share(baseline["session"]), skipped_share(flooded["session"])
+    print(f"\nskipped ticks: {base:.1%} without flood, {flood:.1%} with it")
+    assert flood <= base + FLOOD_EXTRA_SKIPPED_MAX
+
+
+def test_flood_keeps_the_control_figures(flooded):
+    assert_control_quality(flooded)
