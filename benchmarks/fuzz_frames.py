@@ -31,7 +31,7 @@ import can
 
 from clutchd import config as config_mod
 from clutchd.bus.codec import EXTENDED_FLAG, load_database
-from clutchd.bus.dbcmap import InputMap, InputsMapping, MappingConfig, compile_plan
+from clutchd.bus.dbcmap import InputMap, InputsMapping, compile_plan
 from clutchd.bus.loopback import LoopbackBus
 from clutchd.bus.transport import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 from clutchd.core.types import OUTPUT_SIGNAL_NAMES

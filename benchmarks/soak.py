@@ -3,10 +3,11 @@
 Runs the closed loop of ``hil`` (the real ``Service`` and ``hil.run_vehicle`` on a
 ``SimClock``, as ``hil.closed_loop`` does, but without its per-tick log, which
 grows by design and would hide a leak) over the shipped scenarios (idle slip
-engagements, the drive cycle) back to back, the learned values carried from run
-to run like an ECU's, with faults of every kind of ``clutchd.bus.faulty``
-(interface down, bus-off, ENOBUFS, recv raising, bus object dying) injected at
-random instants into clutchd's bus. Prints, and checks against its goal:
+engagements, the drive cycle) back to back, each scenario's learned values
+carried to its next run like an ECU's (each scenario is its own vehicle, with
+its own clutch), with faults of every kind of ``clutchd.bus.faulty`` (interface
+down, bus-off, ENOBUFS, recv raising, bus object dying) injected at random
+instants into clutchd's bus. Prints, and checks against its goal:
 
   * every fault recovered from (the link's fault episodes all end "up"), every
     tick run and every command finite and within the gate's limits;
@@ -64,7 +65,7 @@ DAEMON_MODULES = ("*/clutchd/service.py", "*/clutchd/pipeline.py", "*/clutchd/lo
 # goals
 DAEMON_SLOPE_MAX_KB_H = 100.0         # clutchd's own retained allocations (the RSS is ~60 MB)
 BLOCKS_SLOPE_MAX_H = 5000.0           # small-object memory blocks between runs (~64 B each)
-RSS_GROWTH_MAX_KB = 2048.0            # RSS after the last run over the highest of the first half
+RSS_SLOPE_MAX_KB_H = 1024.0           # RSS between runs, over the second half of the soak
 OBJECTS_SLOPE_MAX_H = 1000.0          # Python objects between runs
 # clutchd drains its receive queue every tick; while a failing bus waits to be closed
 # (reopen_after_s) it may fill for that long: the goal is twice that many frames
@@ -221,7 +222,8 @@ def main() -> int:
     rng = random.Random(args.seed)
     windows = TraceWindows()
     wall0 = time.monotonic()
-    sim_s, learned, run_no = 0.0, None, 0
+    sim_s, run_no = 0.0, 0
+    memory: dict[str, object] = {}          # per scenario (vehicle): its learned values
     injected, link_totals = Counter(), Counter()
     problems: list[str] = []
     between_h, between_rss_kb, between_objects, between_blocks = [], [], [], []
@@ -233,14 +235,14 @@ def main() -> int:
         duration_s = min(scenario.duration_s, max(args.hours * 3600.0 - sim_s, 2 * QUIET_EDGE_S + 1.0))
         schedule = fault_schedule(rng, duration_s)
         service, injector, watch, run_overruns = run_once(
-            cfg, plan, scenario, learned, schedule, duration_s,
+            cfg, plan, scenario, memory.get(scenario.name), schedule, duration_s,
             lambda inj, base=sim_s: Watch(cfg, inj, windows, base))
         link = service.link
         n_expected = round(duration_s / cfg.loop.period_s)
         if abs(watch.ticks - n_expected) > 2:
             problems.append(f"run {run_no}: {watch.ticks} ticks, expected {n_expected}")
         problems += [f"run {run_no}: {p}" for p in watch.problems[:3]]
-        learned = service.controller.learned_state()
+        learned = memory[scenario.name] = service.controller.learned_state()
         if learned.problem(cfg.control) is not None:
             problems.append(f"run {run_no}: {learned.problem(cfg.control)}")
         if link.faults != link.recoveries or link.state != "up":
@@ -274,10 +276,9 @@ def main() -> int:
     wall_s = time.monotonic() - wall0
     hours = sim_s / 3600.0
     daemon_slope = float(np.median(windows.slopes_kb_h)) if windows.slopes_kb_h else math.nan
-    # the RSS climbs to the high-water mark of the largest run (heap fragmentation) and stays:
-    # growth is the last run's RSS over the highest of the first half of the runs
-    half = max(len(between_rss_kb) // 2, 1)
-    rss_growth_kb = between_rss_kb[-1] - max(between_rss_kb[:half])
+    # the RSS climbs in steps to a high-water mark (the vehicle's truth log is reallocated as it
+    # grows, and the heap keeps the pages) and stays: its slope over the second half of the runs
+    half = len(between_rss_kb) // 2
     rss_slope = slope_per_hour(between_h[half:], between_rss_kb[half:])
     # the first two runs (one of each scenario) fill the caches
     objects_slope = slope_per_hour(between_h[2:], between_objects[2:])
@@ -297,9 +298,8 @@ def main() -> int:
     slopes = ", ".join(f"{v:+.0f}" for v in windows.slopes_kb_h)
     print(f"  memory slope, clutchd's modules (tracemalloc, {len(windows.slopes_kb_h)} windows of "
           f"{TRACE_WINDOW_S:g} s): median {daemon_slope:+.1f} kB/h [{slopes}] (goal <= {DAEMON_SLOPE_MAX_KB_H:g})")
-    print(f"  RSS between runs: {', '.join(f'{v / 1024:.1f}' for v in between_rss_kb)} MB; growth over the "
-          f"first half's peak {rss_growth_kb:+.0f} kB (goal <= {RSS_GROWTH_MAX_KB:g}), slope over the second "
-          f"half {rss_slope:+.1f} kB/h")
+    print(f"  RSS between runs: {', '.join(f'{v / 1024:.1f}' for v in between_rss_kb)} MB; slope over the "
+          f"second half {rss_slope:+.1f} kB/h (goal <= {RSS_SLOPE_MAX_KB_H:g})")
     print(f"  Python objects between runs: {', '.join(str(n) for n in between_objects)}; slope "
           f"{objects_slope:+.0f} /h (goal <= {OBJECTS_SLOPE_MAX_H:g})")
     print(f"  small-object blocks between runs: {', '.join(str(n) for n in between_blocks)}; slope "
@@ -308,7 +308,7 @@ def main() -> int:
         problems.append("a queue grew")
     if not daemon_slope <= DAEMON_SLOPE_MAX_KB_H:
         problems.append("clutchd's memory grows within the runs")
-    if rss_growth_kb > RSS_GROWTH_MAX_KB or objects_slope > OBJECTS_SLOPE_MAX_H or blocks_slope > BLOCKS_SLOPE_MAX_H:
+    if rss_slope > RSS_SLOPE_MAX_KB_H or objects_slope > OBJECTS_SLOPE_MAX_H or blocks_slope > BLOCKS_SLOPE_MAX_H:
         problems.append("the process grows between runs")
     for p in problems:
         print(f"  FAIL: {p}")

@@ -11,18 +11,17 @@ from __future__ import annotations
 
 import asyncio
 import errno
-import itertools
 import time
 
 import can
 import pytest
 
 import fault_table as table
-from fault_rig import PERIOD_S, STEADY, Restbus, bus_flag_seen_after, episode, run_service
+from fault_rig import PERIOD_S, Restbus, bus_flag_seen_after, episode, run_service
 from clutchd.bus.faulty import FaultInjector, FaultyBus
 from clutchd.bus.loopback import LoopbackBus
 from clutchd.bus.transport import LINK_UP, Transmitter
-from clutchd.clock import MonotonicClock, SimClock
+from clutchd.clock import MonotonicClock
 from clutchd.core.types import CTRL_TORQUE
 from clutchd.service import Service
 
@@ -113,6 +112,53 @@ def test_bus_fault_is_survived_counted_and_recovered(cfg, plan, db, kind):
         + ", ".join(f"{k}={v}" for k, v in counters.items()) + "; CCU_2.FaultFlags bit 0"))
 
 
+def test_each_fault_behaves_as_socketcan_shows_it():
+    """The model behind the rows above, on a loopback pair (one fault at a time)."""
+    injector = FaultInjector()
+    bus, peer = FaultyBus("model", injector=injector), LoopbackBus("model")
+    frame = can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes(8))
+    try:
+        peer.send(frame)
+        assert bus.recv(0) is not None                         # no fault: transparent
+        injector.begin("down")
+        peer.send(frame)
+        with pytest.raises(can.CanOperationError) as e:
+            bus.recv(0)
+        assert e.value.error_code == errno.ENETDOWN            # once ...
+        assert bus.recv(0) is None                             # ... then nothing: the frame is lost
+        with pytest.raises(can.CanOperationError) as e:
+            bus.send(frame)
+        assert e.value.error_code == errno.ENETDOWN
+        injector.end("down")
+        bus.send(frame)
+        assert peer.recv(0) is not None
+        injector.begin("enobufs")
+        with pytest.raises(can.CanOperationError) as e:
+            bus.send(frame)
+        assert e.value.error_code == errno.ENOBUFS
+        injector.end("enobufs")
+        injector.begin("recv_raise")
+        for _ in range(3):
+            with pytest.raises(can.CanOperationError) as e:
+                bus.recv(0)
+            assert e.value.error_code == errno.EIO
+        injector.end("recv_raise")
+        injector.begin("dead")
+        with pytest.raises(can.CanInitializationError):
+            FaultyBus("model", injector=injector)               # no such device while dead
+        injector.end("dead")
+        with pytest.raises(can.CanOperationError):
+            bus.recv(0)                                        # the old object stays dead
+        again = FaultyBus("model", injector=injector)         # a new one works
+        peer.send(frame)
+        assert again.recv(0) is not None
+        again.shutdown()
+        assert dict(injector.injected) == {"down": 1, "enobufs": 1, "recv_raise": 1, "dead": 1}
+    finally:
+        bus.shutdown()
+        peer.shutdown()
+
+
 def test_the_bus_off_model_would_burst_stale_frames_without_clutchd_holding_back():
     """Control for the bus-off row: a sender that does not stop at bus-off gets its old
     frames sent in one burst at the restart (the interface's queue), so that row's
@@ -147,7 +193,7 @@ def test_recv_raising_in_the_notifier_thread_is_caught_and_the_reader_restarted(
     windows = [("recv_raise", t0 + 1.0 + i * 1.2, t0 + 1.3 + i * 1.2) for i in range(3)]
     until_s = 1.0 + 3 * 1.2 + 0.3
     injector = FaultInjector(time.monotonic, windows)
-    channel = f"faults-notifier-{next(itertools.count())}-{id(injector)}"
+    channel = f"faults-notifier-{id(injector)}"
     daemon_bus = FaultyBus(channel, injector=injector, inner_interface="virtual")
     ecu_bus = can.Bus(interface="virtual", channel=channel)
     service = Service(cfg, plan, daemon_bus, clock)

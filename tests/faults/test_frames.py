@@ -20,10 +20,10 @@ from hypothesis import strategies as st
 import fault_table as table
 from fault_rig import CCU_1, CCU_2, PERIOD_S, STEADY, ccu_field, episode, run_service
 from ecu_helpers import CLUTCHD_DBC, REPO, Ecu
-from clutchd import config as config_mod
 from clutchd.bus.codec import EXTENDED_FLAG, load_database
 from clutchd.bus.dbcmap import InputMap, InputsMapping, MappingConfig, compile_plan
 from clutchd.bus.loopback import LoopbackBus
+from clutchd.bus.parser import InputParser
 from clutchd.core.types import INPUT_SIGNAL_NAMES, OUTPUT_SIGNAL_NAMES, CTRL_FALLBACK, CTRL_TORQUE
 from clutchd.service import FAULT_FLAG_BUS, FAULT_FLAG_DATA, Service
 
@@ -227,7 +227,10 @@ def test_another_sender_on_clutchds_ids_is_detected_reported_and_clutchd_stops_s
 
 
 def test_own_echoes_are_not_another_sender(cfg, plan):
-    """With receive_own_messages the driver marks echoes (is_rx False): not a foreign sender."""
+    """With receive_own_messages the driver marks echoes (is_rx False): not a foreign sender.
+    The link's filters pass clutchd's own IDs, so that another sender is seen at all."""
+    filters = InputParser(plan).filters(own_ids=True)
+    assert {f["can_id"] for f in filters} == {0x100, 0x110, 0x120, 0x130, 0x140, 0x150, 0x200, 0x210, 0x220}
     channel = "faults-echo"
     bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
     clock = ManualClock()

@@ -47,6 +47,7 @@ DEFAULT_INNER_INTERFACE = "clutchd_loopback"
 DEFAULT_TX_QUEUE_FRAMES = 10       # a SocketCAN interface's default txqueuelen
 RECV_SLICE_S = 0.005               # a blocking recv checks for injected frames this often
 
+
 class FaultInjector:
     """Which faults are on, from a schedule on ``clock`` or by hand; counts everything."""
 
@@ -67,7 +68,8 @@ class FaultInjector:
         self.active: frozenset[str] = frozenset()
         self.changes = 0                   # grows at every switch; buses compare it
         self.tx_queue_frames = tx_queue_frames
-        self.injected: Counter[str] = Counter()
+        self.injected: Counter[str] = Counter()      # windows started, per kind
+        self.ended: Counter[str] = Counter()         # windows ended, per kind
         self.effects: Counter[str] = Counter()
         self.buses: "weakref.WeakSet[FaultyBus]" = weakref.WeakSet()   # the buses it drives
         self._lock = threading.Lock()
@@ -105,7 +107,7 @@ class FaultInjector:
         self._depth[kind] = max(self._depth[kind] + step, 0)
         now = self._depth[kind] > 0
         if now != was:
-            self.injected[kind] += now
+            (self.injected if now else self.ended)[kind] += 1
             self.active = frozenset(k for k, d in self._depth.items() if d > 0)
             self.changes += 1
 
@@ -138,7 +140,9 @@ class FaultyBus(can.BusABC):
         if injector is not None:
             injector.buses.add(self)
         self._seen_changes = injector.changes if injector is not None else 0
-        self._seen_active = injector.active if injector is not None else frozenset()
+        # starts and ends seen, per kind (a window may start and end between two operations)
+        self._seen_started = Counter(injector.injected) if injector is not None else Counter()
+        self._seen_ended = Counter(injector.ended) if injector is not None else Counter()
         self._dead = False
         self._recv_error: int | None = None          # one recv error to raise (ENETDOWN)
         self._rx_injected: deque[can.Message] = deque()
@@ -159,8 +163,10 @@ class FaultyBus(can.BusABC):
         active = injector.update()
         if injector.changes == self._seen_changes:
             return active
-        started, ended = active - self._seen_active, self._seen_active - active
-        self._seen_changes, self._seen_active = injector.changes, active
+        self._seen_changes = injector.changes
+        started = {k for k in FAULT_KINDS if injector.injected[k] != self._seen_started[k]}
+        ended = {k for k in FAULT_KINDS if injector.ended[k] != self._seen_ended[k]}
+        self._seen_started, self._seen_ended = Counter(injector.injected), Counter(injector.ended)
         effects = injector.effects
         if "down" in started:
             self._recv_error = errno.ENETDOWN

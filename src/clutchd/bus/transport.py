@@ -14,9 +14,11 @@ Notifier would otherwise log them at debug level or end its thread silently).
 ``t_s`` is ``clock()`` at reception if a clock is given (live: the loop's monotonic
 clock, to compare with tick times), else the message's own timestamp (simulation
 with ``preserve_timestamps=True``: the plant stamps frames with sim time).
-A frame the driver marks as our own echo (``is_rx`` False: socketcan and virtual
-with ``receive_own_messages``) is counted and not delivered, so that any frame on
-clutchd's own IDs that does reach the parser was sent by another node.
+On a bus opened with ``receive_own_messages`` (python-can's virtual one), a frame
+marked ``is_rx`` False is our own echo: counted and not delivered, so that any frame
+on clutchd's own IDs that does reach the parser was sent by another node. On
+socketcan ``is_rx`` False also marks frames of other sockets on this host (another
+process on vcan0, a local gateway), so it is not used there.
 
 A filter that the driver does not apply in the kernel/hardware is applied by
 python-can in ``recv`` itself, and then ``recv(timeout=0)`` returns None for a
@@ -166,6 +168,9 @@ class Receiver:
         self._bus = bus
         self._callback = callback
         self.mode = mode
+        # is_rx False marks our own echo only on a bus asked to echo (the virtual one): on
+        # socketcan it also marks every frame sent by another socket of this host.
+        self._echoes = bool(getattr(bus, "receive_own_messages", False))
         self._clock = clock
         self._on_error = on_error
         self._max_frames = max_frames_per_drain
@@ -239,7 +244,7 @@ class Receiver:
         if msg.is_remote_frame:
             self.remote_frames += 1
             return
-        if not msg.is_rx:
+        if self._echoes and not msg.is_rx:
             self.own_echo += 1
             return
         self.received += 1
