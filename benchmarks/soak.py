@@ -14,11 +14,12 @@ instants into clutchd's bus. Prints, and checks against its goal:
   * the learned values (alpha, beta, l) within their bounds at every tick;
   * no unbounded queue: clutchd's receive queue and the bus-off TX queue stay
     small, the in-process bus never overruns;
-  * no memory growth, as slopes per simulated hour: tracemalloc in windows of
-    ``TRACE_WINDOW_S`` every ``TRACE_EVERY_S`` (tracing everything all the time makes
-    the loop 8x slower), counting what clutchd's own modules allocated during the
-    window and still hold (a leak grows with the window, a steady state does not;
-    a fault leaves a bounded step: the last exception, the dead bus's queue); and,
+  * no memory growth, as slopes per simulated hour: tracemalloc over
+    ``TRACE_WINDOW_S`` of every ``TRACE_EVERY_RUNS``-th drive run (tracing everything
+    all the time makes the loop 8x slower), counting what clutchd's own modules
+    allocated since the window began and still hold. That rises at first, as the
+    daemon's long-lived state is replaced by new objects (a few kB), then levels off;
+    a leak keeps rising: the slope is fitted over the window's second half. And,
     between runs (the vehicle's truth log, which grows by design, freed), the RSS,
     the number of Python objects and of small-object blocks (``sys.getallocatedblocks``).
 
@@ -57,13 +58,14 @@ SCENARIOS = ("idle-slip", "drive")
 FAULT_MEAN_INTERVAL_S = 30.0          # faults arrive as a Poisson process
 FAULT_MIN_S, FAULT_MAX_S = 0.02, 3.0  # durations log-uniform in between
 QUIET_EDGE_S = 20.0                   # no fault this close to a run's start or end
-TRACE_EVERY_S = 1200.0                # a tracemalloc window every this many simulated seconds
-TRACE_WINDOW_S = 240.0                # ... this long,
-TRACE_SAMPLES = 8                     # ... sampled this many times
+TRACE_EVERY_RUNS = 3                  # tracemalloc in every this many-th drive run (the longest),
+TRACE_START_S = 60.0                  # ... from this simulated time in the run
+TRACE_WINDOW_S = 600.0                # ... for this long,
+TRACE_SAMPLE_S = 50.0                 # ... sampled this often
 DAEMON_MODULES = ("*/clutchd/service.py", "*/clutchd/pipeline.py", "*/clutchd/loopstats.py",
                   "*/clutchd/persist.py", "*/clutchd/bus/*", "*/clutchd/core/*")
 # goals
-DAEMON_SLOPE_MAX_KB_H = 100.0         # clutchd's own retained allocations (the RSS is ~60 MB)
+DAEMON_SLOPE_MAX_KB_H = 25.0          # clutchd's own retained allocations (the RSS is ~60 MB)
 BLOCKS_SLOPE_MAX_H = 5000.0           # small-object memory blocks between runs (~64 B each)
 RSS_SLOPE_MAX_KB_H = 1024.0           # RSS between runs, over the second half of the soak
 OBJECTS_SLOPE_MAX_H = 1000.0          # Python objects between runs
@@ -86,28 +88,29 @@ def daemon_kb() -> float:
     return sum(s.size for s in snap.statistics("filename")) / 1024
 
 
-class TraceWindows:
-    """tracemalloc on for ``TRACE_WINDOW_S`` every ``TRACE_EVERY_S``; one slope per window."""
+class TraceWindow:
+    """tracemalloc over one run from ``TRACE_START_S`` for ``TRACE_WINDOW_S``: the slope of
+    clutchd's retained allocations over the window's second half (module doc)."""
 
     def __init__(self) -> None:
-        self.slopes_kb_h: list[float] = []
-        self._next_start_s = TRACE_EVERY_S / 2
-        self._samples: list[tuple[float, float]] = []
+        self.samples: list[tuple[float, float]] = []
+        self._next_s = TRACE_START_S
 
-    def at(self, sim_s: float) -> None:
-        if not tracemalloc.is_tracing():
-            if sim_s >= self._next_start_s:
-                tracemalloc.start()
-                self._samples = [(sim_s, 0.0)]
+    def at(self, t_s: float) -> None:
+        if t_s < self._next_s or self._next_s > TRACE_START_S + TRACE_WINDOW_S:
             return
-        t0 = self._samples[0][0]
-        if sim_s >= t0 + len(self._samples) * TRACE_WINDOW_S / TRACE_SAMPLES:
-            self._samples.append((sim_s, daemon_kb()))
-        if len(self._samples) > TRACE_SAMPLES:
+        if not self.samples:
+            tracemalloc.start()
+            self.samples.append((t_s, 0.0))
+        else:
+            self.samples.append((t_s, daemon_kb()))
+        self._next_s += TRACE_SAMPLE_S
+        if self._next_s > TRACE_START_S + TRACE_WINDOW_S:
             tracemalloc.stop()
-            h = [(t - t0) / 3600.0 for t, _ in self._samples[1:]]
-            self.slopes_kb_h.append(slope_per_hour(h, [kb for _, kb in self._samples[1:]]))
-            self._next_start_s = t0 + TRACE_EVERY_S
+
+    def slope_kb_h(self) -> float:
+        second_half = [(t, kb) for t, kb in self.samples if t >= TRACE_START_S + TRACE_WINDOW_S / 2]
+        return slope_per_hour([t / 3600.0 for t, _ in second_half], [kb for _, kb in second_half])
 
     def stop(self) -> None:
         if tracemalloc.is_tracing():
@@ -134,8 +137,8 @@ def slope_per_hour(hours: list[float], values: list[float]) -> float:
 class Watch:
     """Every tick of one run: the command and the learned values in bounds, the queues' sizes."""
 
-    def __init__(self, cfg, injector: faulty.FaultInjector, windows: "TraceWindows", base_s: float) -> None:
-        self.cfg, self.injector, self.windows, self.base_s = cfg, injector, windows, base_s
+    def __init__(self, cfg, injector: faulty.FaultInjector, trace: TraceWindow | None) -> None:
+        self.cfg, self.injector, self.trace = cfg, injector, trace
         self.ticks = 0
         self.problems: list[str] = []
         self.extremes = {name: [math.inf, -math.inf] for name in ("alpha", "beta", "l")}
@@ -159,7 +162,8 @@ class Watch:
             # the loopback bus's receive deque (python-can has no API for a queue's length)
             self.max_rx_queue = max(self.max_rx_queue, len(getattr(bus.inner, "_queue", ())))
             self.max_tx_queue = max(self.max_tx_queue, bus.queued_frames)
-        self.windows.at(self.base_s + t_s)
+        if self.trace is not None:
+            self.trace.at(t_s)
 
 
 _channels = itertools.count()
@@ -220,7 +224,8 @@ def main() -> int:
     rx_queue_goal = round(RX_QUEUE_GOAL_PERIODS * frames_per_s * cfg.supervision.reopen_after_s)
     scenarios = [load_scenario(name) for name in SCENARIOS]
     rng = random.Random(args.seed)
-    windows = TraceWindows()
+    slopes_kb_h: list[float] = []
+    drive_runs = 0
     wall0 = time.monotonic()
     sim_s, run_no = 0.0, 0
     memory: dict[str, object] = {}          # per scenario (vehicle): its learned values
@@ -234,9 +239,16 @@ def main() -> int:
         scenario = scenarios[run_no % len(scenarios)]
         duration_s = min(scenario.duration_s, max(args.hours * 3600.0 - sim_s, 2 * QUIET_EDGE_S + 1.0))
         schedule = fault_schedule(rng, duration_s)
+        trace = None
+        if scenario.name == "drive" and duration_s >= TRACE_START_S + TRACE_WINDOW_S:
+            trace = TraceWindow() if drive_runs % TRACE_EVERY_RUNS == 0 else None
+            drive_runs += 1
         service, injector, watch, run_overruns = run_once(
             cfg, plan, scenario, memory.get(scenario.name), schedule, duration_s,
-            lambda inj, base=sim_s: Watch(cfg, inj, windows, base))
+            lambda inj: Watch(cfg, inj, trace))
+        if trace is not None:
+            trace.stop()
+            slopes_kb_h.append(trace.slope_kb_h())
         link = service.link
         n_expected = round(duration_s / cfg.loop.period_s)
         if abs(watch.ticks - n_expected) > 2:
@@ -272,10 +284,9 @@ def main() -> int:
         between_objects.append(len(gc.get_objects()))
         between_blocks.append(sys.getallocatedblocks())
 
-    windows.stop()
     wall_s = time.monotonic() - wall0
     hours = sim_s / 3600.0
-    daemon_slope = float(np.median(windows.slopes_kb_h)) if windows.slopes_kb_h else math.nan
+    daemon_slope = float(np.median(slopes_kb_h)) if slopes_kb_h else math.nan
     # the RSS climbs in steps to a high-water mark (the vehicle's truth log is reallocated as it
     # grows, and the heap keeps the pages) and stays: its slope over the second half of the runs
     half = len(between_rss_kb) // 2
@@ -295,8 +306,8 @@ def main() -> int:
           f"[{l_bounds.l_min}, {l_bounds.l_max}]")
     print(f"  queues: clutchd's receive queue max {max_rx_queue} frames (goal <= {rx_queue_goal}), "
           f"bus-off TX queue max {max_tx_queue} (frames sent stale: 0 is checked), overruns {overruns} (goal 0)")
-    slopes = ", ".join(f"{v:+.0f}" for v in windows.slopes_kb_h)
-    print(f"  memory slope, clutchd's modules (tracemalloc, {len(windows.slopes_kb_h)} windows of "
+    slopes = ", ".join(f"{v:+.1f}" for v in slopes_kb_h)
+    print(f"  memory slope, clutchd's modules (tracemalloc, {len(slopes_kb_h)} windows of "
           f"{TRACE_WINDOW_S:g} s): median {daemon_slope:+.1f} kB/h [{slopes}] (goal <= {DAEMON_SLOPE_MAX_KB_H:g})")
     print(f"  RSS between runs: {', '.join(f'{v / 1024:.1f}' for v in between_rss_kb)} MB; slope over the "
           f"second half {rss_slope:+.1f} kB/h (goal <= {RSS_SLOPE_MAX_KB_H:g})")
