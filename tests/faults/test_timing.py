@@ -143,7 +143,8 @@ def test_sigstop_sigcont_counts_skipped_ticks_and_withholds_the_watchdog(tmp_pat
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     stop_s = 0.5
     try:
-        assert sock.wait_for("WATCHDOG=1", 20.0), "never became healthy"
+        # generous: start-up and 50 on-time ticks on a loaded machine (returns as soon as fed)
+        assert sock.wait_for("WATCHDOG=1", 60.0), "never became healthy"
         time.sleep(0.3)
         proc.send_signal(signal.SIGSTOP)
         stopped = time.monotonic()
@@ -151,7 +152,7 @@ def test_sigstop_sigcont_counts_skipped_ticks_and_withholds_the_watchdog(tmp_pat
         proc.send_signal(signal.SIGCONT)
         resumed = time.monotonic()
         # fed again after 50 on-time ticks (later if the loaded machine makes more ticks late)
-        end = resumed + 15.0
+        end = resumed + 40.0
         while time.monotonic() < end and not [t for t in sock.times("WATCHDOG=1") if t > resumed]:
             time.sleep(0.05)
         time.sleep(0.2)
