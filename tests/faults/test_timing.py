@@ -50,10 +50,15 @@ def test_cpu_hog_and_blocked_loop_skip_ticks_withhold_the_watchdog_and_resume_wi
     plan_s = [(1.5, _spin, HOG_S), (3.0, time.sleep, BLOCK_S)]
     modes, streaks = [], []
 
+    def fed_after(stall) -> bool:
+        return any(t > stall[1] for t in sock.times("WATCHDOG=1"))
+
     def hook(t, inp, out):
         modes.append((t, out.ctrl_mode))
         streaks.append((time.monotonic(), service.on_time_ticks))
-        if plan_s and t - t0 >= plan_s[0][0]:
+        # the next stall only once the watchdog is fed again after the last one: a loaded
+        # machine may need longer than the planned gap to string healthy_after_ticks together
+        if plan_s and t - t0 >= plan_s[0][0] and (not stalls or fed_after(stalls[-1])):
             _, stall, seconds = plan_s.pop(0)
             start = time.monotonic()
             stall(seconds)                              # the loop thread is busy / blocked
@@ -61,13 +66,11 @@ def test_cpu_hog_and_blocked_loop_skip_ticks_withhold_the_watchdog_and_resume_wi
 
     service.tick_hooks.append(hook)
 
-    def fed_after_last_stall() -> bool:
-        return len(stalls) == 2 and any(t > stalls[1][1] for t in sock.times("WATCHDOG=1"))
-
     async def ecus():
         k = 0
         # on a loaded machine more ticks may be late: run on until the watchdog is fed again
-        while time.monotonic() - t0 < 4.5 or not (fed_after_last_stall() or time.monotonic() - t0 > 15):
+        while time.monotonic() - t0 < 4.5 or not (
+                (len(stalls) == 2 and fed_after(stalls[1])) or time.monotonic() - t0 > 60):
             k += 1
             await clock.sleep_until(t0 + k * PERIOD_S)
             for frame, payloads in ecu.payloads.items():
@@ -92,7 +95,7 @@ def test_cpu_hog_and_blocked_loop_skip_ticks_withhold_the_watchdog_and_resume_wi
             flags.append((m.timestamp, int(ccu_field(db, m, "FaultFlags"))))
     ecu_bus.shutdown()
 
-    assert len(stalls) == 2
+    assert len(stalls) == 2, f"the watchdog was not fed again within 60 s of stall {len(stalls)}"
     stats = service.stats
     stall_ticks = [(end - start) / PERIOD_S for start, end, _ in stalls]
     assert stats.skipped >= sum(stall_ticks) - 4, (stats.skipped, stall_ticks)
