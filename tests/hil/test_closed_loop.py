@@ -55,8 +55,9 @@ def test_idle_slip_tracking_converged(idle_long):
     assert converged <= TRACK_CONVERGED_MAX_NM
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: engagements 1-3 already track within ~2.9 Nm "
-                   "(alpha adapts inside the first hold), so 30-32 is only ~20-25 % better; see issue 5")
+@pytest.mark.xfail(strict=True, reason="not met yet: engagements 1-3 already track within 1.7-2.6 Nm "
+                   "(alpha adapts inside the first hold), so 30-32 (1.3-1.4 Nm) is only 22-47 % better; "
+                   "see issue 5")
 def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
     _, _, a = idle_long
     start = metrics.tracking_rms_nm(a, range(1, 4))
@@ -64,9 +65,10 @@ def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: the plant's TPTM swings within each engagement "
-                   "as the pack heats; worst after engagement 10: independent ~+20 % alpha / 0.2 bar "
-                   "beta, RLS 7.5 % alpha; see issue 5")
+@pytest.mark.xfail(strict=True, reason="not met yet: the pack's friction swings 3-7 % within each "
+                   "engagement as it heats; worst after engagement 10: independent +14 % alpha / "
+                   "+0.09 bar beta (band and hold see different friction), RLS 4.3 % / 0.065 bar; "
+                   "see issue 5")
 def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long):
     method, _, a = idle_long
     worst_a = worst_b = 0.0

@@ -145,21 +145,25 @@ def test_actuator_settles_half_the_play_off_target(oil_degc, width_bar):
     assert act.p_actual_bar == pytest.approx(2.0 + width_bar / 2, abs=1e-9)      # inside the play: stays
 
 
-def test_heating_moves_touch_point_down_and_raises_friction():
+def test_heating_raises_friction_at_once_and_moves_the_touch_point_down_with_the_oil():
     clutch, thermal = ClutchParams(), ThermalParams(ambient_degc=ThermalParams().oil_init_degc)
     pack = ClutchPack(clutch, thermal)
     kiss0, gain0 = pack.kiss_bar, pack.friction_gain
     pack.heat(20_000.0, 0.01)                      # one idle engagement's worth of heat
     d_theta = 20_000.0 / thermal.pack_heat_capacity_j_k
     assert pack.pack_temp_degc == pytest.approx(thermal.pack_init_degc + d_theta, rel=1e-6)
-    assert pack.kiss_bar == pytest.approx(kiss0 + clutch.kiss_per_k_bar * d_theta, rel=1e-3)
+    # friction follows the plates at once; the touch point waits for the oil
     assert pack.friction_gain == pytest.approx(gain0 * (1 + clutch.friction_gain_per_k * d_theta), rel=1e-3)
-    assert pack.kiss_bar < kiss0 and pack.friction_gain > gain0
-    # the pack then cools into the oil, which warms
+    assert pack.friction_gain > gain0
+    assert abs(pack.kiss_bar - kiss0) < 1e-3
+    # the pack then cools into the oil, which warms: the touch point falls with it
     for _ in range(3000):
         pack.heat(0.0, 0.1)
+    d_oil = pack.oil_temp_degc - thermal.oil_init_degc
     assert pack.pack_temp_degc < thermal.pack_init_degc + 0.1 * d_theta
-    assert pack.oil_temp_degc > thermal.oil_init_degc
+    assert d_oil > 0.5 * 20_000.0 / thermal.oil_heat_capacity_j_k
+    assert pack.kiss_bar == pytest.approx(kiss0 + clutch.kiss_per_k_oil_bar * d_oil, rel=1e-6)
+    assert pack.kiss_bar < kiss0
 
 
 def test_slip_heats_the_pack_in_the_plant():
@@ -167,7 +171,7 @@ def test_slip_heats_the_pack_in_the_plant():
     plant.brake_torque_nm = 3000.0                # vehicle held: the motor side stays at rest
     hold_pressure(plant, 2.5)
     plant.t_ind_nm = plant.t_ind_req_nm = 0.0
-    temp0, kiss0, gain0 = plant.pack.pack_temp_degc, plant.pack.kiss_bar, plant.pack.friction_gain
+    temp0, gain0 = plant.pack.pack_temp_degc, plant.pack.friction_gain
     plant.w_e = 800 * RPM
     for _ in range(50):                           # hold the engine at idle by hand: 0.5 s of slip
         plant.w_e = 800 * RPM
@@ -175,7 +179,7 @@ def test_slip_heats_the_pack_in_the_plant():
     energy = plant.slip_energy_j
     assert energy == pytest.approx(plant.clutch_capacity_nm * 800 * RPM * 0.5, rel=0.05)
     assert plant.pack.pack_temp_degc > temp0 + 0.9 * energy / plant.params.thermal.pack_heat_capacity_j_k
-    assert plant.pack.kiss_bar < kiss0 and plant.pack.friction_gain > gain0
+    assert plant.pack.friction_gain > gain0
 
 
 def test_engine_friction_follows_heywood_fmep():

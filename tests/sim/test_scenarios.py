@@ -75,7 +75,8 @@ def test_idle_slip_heats_the_pack_tptm_shifts_left_and_steepens(idle_slip):
     tr = idle_slip
     start = slice(0, 100)
     ends = [w[-1] for w in engagement_windows(tr)]
-    assert tr["beta_bar"][ends[-1]] < tr["beta_bar"][start].mean() - 0.05
+    # the touch point follows the oil (slow): a few hundredths of a bar over this run
+    assert tr["beta_bar"][ends[-1]] < tr["beta_bar"][start].mean() - 0.03
     assert tr["alpha"][ends[-1]] > tr["alpha"][start].mean() + 0.03
     assert 0.8 <= tr["alpha"].min() and tr["alpha"].max() <= 1.3
     assert -0.4 <= tr["beta_bar"].min() and tr["beta_bar"].max() <= 0.3

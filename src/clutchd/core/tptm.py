@@ -38,9 +38,9 @@ error of (h_true - h) f_n'.
 
 Known limit (both methods, worst for the independent one): the model is one
 (alpha, beta) per clutch state. A slipping pack heats within one engagement (the
-virtual vehicle: friction +3-7 %, touch point -0.04-0.12 bar over one 3 s idle
-hold, recovering in the rest), so the band samples of the ramp up and the alpha
-samples of the hold see different clutches. A hold is one pressure, where only
+virtual vehicle: friction +3-7 % over one 3 s idle hold, recovering in the rest),
+so the band samples of the ramp up and the alpha samples of the hold see
+different clutches. A hold is one pressure, where only
 the torque is observable; W29-W32 put all of its drift into alpha_hat. And
 where the band (beta) and hold (alpha) samples disagree, the independent fixed
 point moves along the poorly conditioned alpha-beta valley (at constant torque
@@ -61,10 +61,12 @@ Independent (3b, W25-W36), with departures and why:
     alpha; method.md demands lambda_n at the same torque band. clutchd takes
     it per sample along the linearized, aligned model
         T_ec_hat = alpha (phi - phi' d_beta),   phi' = F[f_n'(A[p_t] - beta_hat)]
-    i.e. W26 keeps the running means u = <phi/phi'> and v = <T_ec_hat/phi'>
+    i.e. W26 keeps the running means u = <phi/phi'> and v = <T_ec_hat/(alpha_hat phi')>
     (model and measured torque in pressure units, "pressure at the same
-    torque"), and the engagement's intercept is
-        delta = lambda_n + beta_hat + d_beta,   d_beta = (u - v/alpha_hat) / (1 - c)
+    torque", each sample with the alpha_hat of its own instant: the friction
+    of the ramp up is not the friction at the end of the hold), and the
+    engagement's intercept is
+        delta = lambda_n + beta_hat + d_beta,   d_beta = (u - v) / (1 - c)
     At the true (alpha, beta), d_beta = 0 for every sample, whatever pressures
     the engagement used. Linear in T_ec_hat, so noise does not bias it.
   * The 1/(1 - c): alpha_hat was fitted under the old beta_hat, so it moves
@@ -72,7 +74,7 @@ Independent (3b, W25-W36), with departures and why:
     phi'/phi. Solving both to first order removes the loop gain
     c = kappa rho u between the two laws (kappa = 1 - exp(-gamma dt sum w),
     the share of its error the alpha law removed during the engagement;
-    u stands for v/alpha_hat, equal at the solution and noise-free). Without it W28 iterates that
+    u stands for v, equal at the solution and noise-free). Without it W28 iterates that
     loop once per engagement and, under W27's averaging, converges slowly.
     c -> 1 means no torque above the band (alpha and beta not separable):
     c is capped at ``coupling_max``. alpha_hat then takes the consistent step
@@ -376,7 +378,7 @@ class IndependentAdapter:
             n = self._n
             self._u_bar = n / (n + 1) * self._u_bar + phi / slope / (n + 1)
             # (model_nm - eps is T_ec_hat with its outliers clipped)
-            self._v_bar = n / (n + 1) * self._v_bar + (model_nm - eps) / slope / (n + 1)
+            self._v_bar = n / (n + 1) * self._v_bar + (model_nm - eps) / alpha / slope / (n + 1)
             self._n = n + 1
             updated = True
         if phi > p.phi_min_nm:
@@ -395,11 +397,11 @@ class IndependentAdapter:
         p = self._p
         if self._n >= p.min_band_samples:
             alpha = self.alpha
-            g = self._u_bar - self._v_bar / alpha
+            g = self._u_bar - self._v_bar
             # share of its initial error the alpha law removed in this engagement: 1 - exp(-sum gamma dt w)
             kappa = 1.0 - math.exp(-p.gamma * self.dt_s * self._w_sum)
             # loop gain between the alpha law and W28, capped (c -> 1: alpha and beta not separable)
-            # (u for v/alpha_hat: equal at the solution, and noise-free, so 1/(1 - c) adds no noise bias)
+            # (u for v: equal at the solution, and noise-free, so 1/(1 - c) adds no noise bias)
             c = min(max(kappa * self._rho_bar * self._u_bar, 0.0), p.coupling_max)
             # W26 result: the x-intercept this engagement sees, d_beta = g / (1 - c)
             delta = self.lambda_n + self.beta + g / (1.0 - c)

@@ -9,7 +9,7 @@ Capacity (Coulomb part) and the torque the pack transmits while slipping:
     F          pack engagement curve at reference friction: torque vs pressure
                above the touch point (its progressive start is the cushion springs)
     g          friction gain mu(theta_p)/mu_ref, rising with pack temperature
-    p_kiss     touch-point pressure, falling with pack temperature
+    p_kiss     touch-point pressure p_kiss(theta_o), falling with oil temperature
     b_drag     viscous drag of the open pack (oil shear)
 
 Thermal model, two nodes (pack: plates and drum; oil: transmission fluid):
@@ -20,6 +20,14 @@ Thermal model, two nodes (pack: plates and drum; oil: transmission fluid):
 so over repeated slip engagements the touch point drifts down and the friction
 gain rises (the TPTM of W Fig. 14-15 shifts left and steepens), and the warmer
 oil narrows the actuator's play (``actuator.ActuatorParams.play_width_bar``).
+
+Which temperature drives what: friction is a property of the plate interface,
+so g follows the pack node, within an engagement. The touch point is where the
+piston has taken up the pack clearance against its return spring; the spring and
+the clearance barely change with a few kelvin of plate temperature (steel
+expands ~12e-6/K: microns over a 1-2 mm clearance), while the oil's temperature
+changes the hydraulic side (viscosity, leakage, the balance chamber): p_kiss
+follows the oil node, the slow drift of W Fig. 15 over dozens of engagements.
 Units: bar, Nm, rad/s, degC, J/K, W/K.
 """
 
@@ -40,8 +48,8 @@ class ClutchParams:
     ``truth.py``). Its 40 Nm/bar asymptotic slope is a physical pack:
     mu n r_m A_p = 0.12 * 8 faces * 0.075 m * 55.6 cm^2 * 1e5 Pa/bar = 40 Nm/bar
     (mu ~0.12 for paper friction material in ATF). The temperature coefficients
-    are chosen so a 60-engagement idle run (pack +50 K) steepens the map by about
-    15 % and moves the touch point by about -0.2 bar, the trend of W Fig. 15.
+    are chosen so a 60-engagement idle run (pack +50 K, oil +20 K) steepens the map
+    by about 15 % and moves the touch point by about -0.2 bar, the trend of W Fig. 15.
     """
 
     pack_dp_bar: tuple[float, ...] = table((0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.0, 9.0), "bar",
@@ -50,8 +58,9 @@ class ClutchParams:
                                                262.0, 342.0), "Nm", "capacity at friction gain 1")
     friction_gain_ref: float = param(1.0, 0.2, 5.0, "", "mu/mu_ref at temp_ref_degc")
     friction_gain_per_k: float = param(0.003, -0.02, 0.02, "1/K", "relative change of mu per kelvin")
-    kiss_ref_bar: float = param(1.0, 0.1, 10.0, "bar", "touch-point pressure at temp_ref_degc")
-    kiss_per_k_bar: float = param(-0.004, -0.05, 0.05, "bar/K", "touch-point pressure change per kelvin")
+    kiss_ref_bar: float = param(1.0, 0.1, 10.0, "bar", "touch-point pressure at oil temperature temp_ref_degc")
+    kiss_per_k_oil_bar: float = param(-0.01, -0.05, 0.05, "bar/K",
+                                      "touch-point pressure change per kelvin of oil temperature")
     kiss_min_bar: float = param(0.4, 0.0, 10.0, "bar", "lower bound of the touch point (spring preload)")
     temp_ref_degc: float = param(40.0, -40.0, 200.0, "degC")
     drag_nm_s_rad: float = param(0.005, 0.0, 1.0, "Nm s/rad", "open-pack viscous drag")
@@ -121,8 +130,9 @@ class ClutchPack:
 
     def _update_map(self) -> None:
         p = self.params
-        d_theta = self.pack_temp_degc - p.temp_ref_degc
         # g = g_ref (1 + k_mu (theta_p - theta_ref))
-        self.friction_gain = max(p.friction_gain_ref * (1.0 + p.friction_gain_per_k * d_theta), 0.0)
-        # p_kiss = p_kiss_ref + k_kiss (theta_p - theta_ref), not below the spring preload
-        self.kiss_bar = max(p.kiss_ref_bar + p.kiss_per_k_bar * d_theta, p.kiss_min_bar)
+        self.friction_gain = max(
+            p.friction_gain_ref * (1.0 + p.friction_gain_per_k * (self.pack_temp_degc - p.temp_ref_degc)), 0.0)
+        # p_kiss = p_kiss_ref + k_kiss (theta_o - theta_ref), not below the spring preload
+        self.kiss_bar = max(p.kiss_ref_bar + p.kiss_per_k_oil_bar * (self.oil_temp_degc - p.temp_ref_degc),
+                            p.kiss_min_bar)
