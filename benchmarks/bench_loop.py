@@ -2,7 +2,8 @@
 
 Runs the real ``Service`` on python-can's virtual bus twice in the same run:
 with the timerfd-woken monotonic clock (clutchd's default) and with plain
-``asyncio.sleep`` scheduling. A sender thread plays the six input frames at
+``asyncio.sleep`` scheduling; then the same timerfd schedule with no work at
+all, the floor this machine's scheduler sets. A sender thread plays the six input frames at
 100 Hz. Reported: tick lateness median / p99 / max, skipped ticks, and the CPU
 of the daemon (process CPU minus the sender thread's own), in % of one core.
 
@@ -28,8 +29,11 @@ from ecu_helpers import Ecu  # noqa: E402
 from clutchd import config as config_mod  # noqa: E402
 from clutchd.bus.codec import load_database  # noqa: E402
 from clutchd.clock import MonotonicClock  # noqa: E402
+from clutchd.loopstats import LoopStats  # noqa: E402
 from clutchd.service import Service  # noqa: E402
 
+PERIOD_S = 0.01
+P99_GOAL_MS, CPU_GOAL_PCT = 0.25, 5.0
 FRAMES = {
     "EMS_1": {"EngSpeed": 800.0, "EngTorqueNom": 40.0},
     "MCU_1": {"MotSpeed": 0.0},
@@ -87,20 +91,50 @@ def measure(precise: bool, seconds: float) -> dict:
     return {**s, "cpu_pct": 100.0 * daemon_cpu / (wall1 - wall0), "frames_per_s": received / (wall1 - wall0)}
 
 
+def floor(seconds: float) -> dict:
+    """The same timerfd schedule with nothing to do: what this machine delivers to an idle loop."""
+    clock = MonotonicClock()
+    n = round(seconds / PERIOD_S)
+    stats = LoopStats(n)
+
+    async def loop():
+        t0, k = clock.now(), 1
+        while k <= n:
+            scheduled = t0 + k * PERIOD_S
+            await clock.sleep_until(scheduled)
+            lateness = clock.now() - scheduled
+            skipped = int(lateness // PERIOD_S)       # as the service: skip, never catch up
+            stats.record(lateness - skipped * PERIOD_S, skipped)
+            k += skipped + 1
+
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    asyncio.run(loop())
+    cpu1, wall1 = time.process_time(), time.monotonic()
+    clock.close()
+    return {**stats.summary(), "cpu_pct": 100.0 * (cpu1 - cpu0) / (wall1 - wall0), "frames_per_s": 0.0}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     args = ap.parse_args()
     rows = [("timerfd (clutchd)", measure(True, args.seconds)),
-            ("asyncio.sleep", measure(False, args.seconds))]
+            ("asyncio.sleep", measure(False, args.seconds)),
+            ("idle timerfd loop", floor(args.seconds))]
     print(f"tick lateness at 100 Hz over {args.seconds:.0f} s, receiving ~600 frames/s")
     print(f"{'scheduler':<20}{'median ms':>10}{'p99 ms':>9}{'max ms':>9}{'skipped':>9}{'CPU %':>8}{'rx/s':>8}")
     for name, r in rows:
         print(f"{name:<20}{r['median_ms']:>10.3f}{r['p99_ms']:>9.3f}{r['max_ms']:>9.3f}{r['skipped']:>9d}"
               f"{r['cpu_pct']:>8.2f}{r['frames_per_s']:>8.0f}")
-    ok = rows[0][1]["p99_ms"] <= 0.25 and rows[0][1]["cpu_pct"] < 5.0
-    print(f"goal: p99 <= 0.25 ms and CPU < 5 % of one core -> {'met' if ok else 'NOT met'}; "
-          f"p99 ratio asyncio.sleep/timerfd = {rows[1][1]['p99_ms'] / max(rows[0][1]['p99_ms'], 1e-9):.1f}x")
+    clutchd, idle = rows[0][1], rows[2][1]
+    ok = clutchd["p99_ms"] <= P99_GOAL_MS and clutchd["cpu_pct"] < CPU_GOAL_PCT
+    print(f"goal: p99 <= {P99_GOAL_MS} ms and CPU < {CPU_GOAL_PCT:g} % of one core -> "
+          f"{'met' if ok else 'NOT met'}; p99 ratio asyncio.sleep/timerfd = "
+          f"{rows[1][1]['p99_ms'] / max(clutchd['p99_ms'], 1e-9):.1f}x, "
+          f"clutchd/idle loop = {clutchd['p99_ms'] / max(idle['p99_ms'], 1e-9):.1f}x")
+    if idle["p99_ms"] > P99_GOAL_MS:
+        print(f"note: this machine wakes even an idle loop with p99 {idle['p99_ms']:.2f} ms: "
+              f"the lateness goal cannot be measured here")
     return 0
 
 
