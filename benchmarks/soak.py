@@ -186,21 +186,9 @@ def run_once(cfg, plan, scenario, learned, schedule, duration_s: float, watch_fa
             await hil.run_vehicle(vehicle, vehicle_bus, clock, duration_s, None, cfg.loop.period_s)
         finally:
             service.request_stop()
-            clock.unregister()
-
-    async def daemon_side():
-        try:
-            await service.run()
-        finally:
-            clock.unregister()
-
-    async def main():
-        clock.register()
-        clock.register()
-        await asyncio.gather(vehicle_side(), daemon_side())
 
     try:
-        asyncio.run(main())
+        asyncio.run(clock.run_participants(vehicle_side(), service.run()))
     finally:
         daemon_bus.shutdown()
         vehicle_bus.shutdown()

@@ -20,6 +20,7 @@ import ctypes.util
 import heapq
 import os
 import time
+from collections.abc import Awaitable
 from typing import Protocol
 
 CLOCK_MONOTONIC = 1
@@ -156,6 +157,22 @@ class SimClock:
             t_s, _, fut = heapq.heappop(self._waiters)
             self._now = max(self._now, t_s)
             fut.set_result(None)
+
+    async def run_participants(self, *coros: Awaitable) -> list:
+        """Run ``coros`` concurrently as participants of this clock.
+
+        All register before any of them sleeps (or time would run ahead of one not yet
+        started); each unregisters when it ends, however it ends, so the others go on.
+        """
+        async def participant(coro: Awaitable):
+            try:
+                return await coro
+            finally:
+                self.unregister()
+
+        for _ in coros:
+            self.register()
+        return await asyncio.gather(*(participant(c) for c in coros))
 
     async def sleep_until(self, t_s: float) -> None:
         fut = asyncio.get_running_loop().create_future()

@@ -176,29 +176,19 @@ def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedS
             await run_vehicle(vehicle, vehicle_bus, clock, end_s, record, cfg.loop.period_s)
         finally:
             services[-1].request_stop()
-            clock.unregister()
 
     async def service_task() -> None:
-        try:
-            await services[0].run()
-            if restart_at_s is not None and vehicle.t_s < end_s:
-                restored, reason = load_learned(cfg, state_path)
-                if reason is not None:
-                    raise RuntimeError(f"restart: {reason}")
-                services.append(new_service(restored))
-                await clock.sleep_until(clock.now() + cfg.loop.period_s)
-                await services[-1].run()
-        finally:
-            clock.unregister()
-
-    async def main() -> None:
-        # Both participants register before either sleeps, or time would run ahead.
-        clock.register()
-        clock.register()
-        await asyncio.gather(vehicle_task(), service_task())
+        await services[0].run()
+        if restart_at_s is not None and vehicle.t_s < end_s:
+            restored, reason = load_learned(cfg, state_path)
+            if reason is not None:
+                raise RuntimeError(f"restart: {reason}")
+            services.append(new_service(restored))
+            await clock.sleep_until(clock.now() + cfg.loop.period_s)
+            await services[-1].run()
 
     try:
-        asyncio.run(main())
+        asyncio.run(clock.run_participants(vehicle_task(), service_task()))
     finally:
         daemon_bus.shutdown()
         vehicle_bus.shutdown()

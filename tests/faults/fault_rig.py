@@ -105,27 +105,14 @@ def run_service(cfg, plan, db, until_s: float, schedule=(), extra=None, script=N
 
     service.tick_hooks.append(hook)
 
-    async def main():
-        clock.register()
-        clock.register()
-
-        async def bus_side():
-            try:
-                await restbus.run(until_s)
-            finally:
-                service.request_stop()
-                clock.unregister()
-
-        async def daemon_side():
-            try:
-                await service.run()
-            finally:
-                clock.unregister()
-
-        await asyncio.gather(bus_side(), daemon_side())
+    async def bus_side():
+        try:
+            await restbus.run(until_s)
+        finally:
+            service.request_stop()
 
     try:
-        asyncio.run(main())
+        asyncio.run(clock.run_participants(bus_side(), service.run()))
     finally:
         service.link.stop()
         daemon_bus.shutdown()

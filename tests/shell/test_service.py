@@ -107,27 +107,14 @@ def run_sim(cfg, plan, db, script, until_s):
         (t, out.ctrl_mode, out.target_pressure_bar, out.estimation_frozen, out.est_clutch_torque_nm,
          inp.request_valid, inp.measurements_valid))))
 
-    async def main():
-        clock.register()
-        clock.register()
-
-        async def bus_side():
-            try:
-                await restbus.run(until_s)
-            finally:
-                service.request_stop()
-                clock.unregister()
-
-        async def daemon_side():
-            try:
-                await service.run()
-            finally:
-                clock.unregister()
-
-        await asyncio.gather(bus_side(), daemon_side())
+    async def bus_side():
+        try:
+            await restbus.run(until_s)
+        finally:
+            service.request_stop()
 
     try:
-        asyncio.run(main())
+        asyncio.run(clock.run_participants(bus_side(), service.run()))
     finally:
         daemon_bus.shutdown()
         ecu_bus.shutdown()
