@@ -265,6 +265,8 @@ control:
     actuator_play_bar:
     - 0.2
     - 0.05
+    reverse_torque_max_nm: 10.0
+    capacity_margin_nm: 20.0
     independent:
       band_lo_nm: 8.0
       band_hi_nm: 40.0

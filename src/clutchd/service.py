@@ -281,6 +281,7 @@ class Service:
                 f"not_sent={link.tx_suppressed} other_sender={parser.foreign_sender} "
                 f"rejected={parser.rejected} counter_jumps={parser.counter_jumps} "
                 f"clamped={parser.request_abs + parser.request_rate} "
+                f"implausible={self.controller.adaptation.implausible} "
                 f"late_ticks={self.counters.late_ticks} fault_flags={flags}")
 
     # -- persistence ------------------------------------------------------------------------

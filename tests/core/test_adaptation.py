@@ -150,3 +150,27 @@ def test_actuator_model_play_rising_inside_falling_and_oil_temperature():
     assert hold(2.0, math.nan) == pytest.approx(2.15, abs=1e-9)  # no temperature: the last width is kept
     hold(3.0, 80.0)
     assert hold(2.0, 80.0) == pytest.approx(2.0 + 0.1, abs=1e-9)  # warm oil, narrower play
+
+
+def test_samples_that_contradict_physics_are_rejected_not_learned():
+    """+-400 Nm spikes on T_ec_hat in 20 % of the ticks: beyond any capacity the bounds allow, or
+    against the slip. Rejected, they leave both methods where the clean run puts them. With the
+    checks disabled the eps clip (independent) and the innovation clip (RLS) are all that is left:
+    RLS's 3-sigma clip copes, the independent method's alpha is pulled several per cent."""
+    truth, n = (1.1, 0.15), 8
+
+    def run(params: TptmParams, outlier_nm: float):
+        pipeline = Pipeline.build(params)
+        # the same seed and outlier_prob draw the same random numbers: outlier_nm = 0 is the clean run
+        last = run_engagements(pipeline, [truth] * n, [PROFILE_A] * n, seed=5, torque_noise_nm=TORQUE_NOISE_NM,
+                               outlier_prob=0.2, outlier_nm=outlier_nm)[-1]
+        return last, pipeline.adaptation.implausible
+
+    clean, rejected_clean = run(TPTM, 0.0)
+    spiked, rejected = run(TPTM, 400.0)
+    learned, _ = run(TptmParams(reverse_torque_max_nm=1e6, capacity_margin_nm=1e6), 400.0)
+    assert rejected_clean == 0 and rejected > 100
+    for method in ("independent", "rls"):
+        (a0, b0), (a1, b1) = getattr(clean, method), getattr(spiked, method)
+        assert abs(a1 / a0 - 1.0) <= 0.005 and abs(b1 - b0) <= 0.005, (method, (a0, b0), (a1, b1))
+    assert learned.independent[0] / clean.independent[0] - 1.0 < -0.03, (clean.independent, learned.independent)

@@ -87,7 +87,7 @@ class LearnedState:
         try:
             state = cls._parse(d, params)
             problem = state.problem(params)
-        except (TypeError, ValueError, KeyError) as exc:
+        except (TypeError, ValueError, KeyError, OverflowError) as exc:   # OverflowError: a huge int
             problem = f"corrupt learned state: {exc}"
         if problem is not None:
             return cls.nominal(params), problem

@@ -238,6 +238,12 @@ class TptmParams:
     actuator_play_bar: tuple[float, ...] = table((0.20, 0.05), "bar",
                                                  "alignment: full width of the valve play (target/actual "
                                                  "hysteresis) at those oil temperatures")
+    reverse_torque_max_nm: float = param(10.0, 0.0, 1e6, "Nm",
+                                         "plausibility: a sample whose transmitted torque opposes the slip by "
+                                         "more than this is rejected (a clutch cannot drive against its slip)")
+    capacity_margin_nm: float = param(20.0, 0.0, 1e6, "Nm",
+                                      "plausibility: a sample above alpha_max f_n(A[p_t] - beta_min) + this, "
+                                      "more than any map within the bounds can carry, is rejected")
     independent: IndependentParams = IndependentParams()
     rls: RlsParams = RlsParams()
 
@@ -503,7 +509,8 @@ class RlsAdapter:
 class TptmAdaptation:
     """Both adapters on one actuator model; ``alpha``/``beta`` are those of the selected method."""
 
-    __slots__ = ("fn", "actuator", "independent", "rls", "use_rls", "alpha", "beta", "active")
+    __slots__ = ("fn", "actuator", "independent", "rls", "use_rls", "alpha", "beta", "active",
+                 "implausible", "_reverse_max_nm", "_capacity_gain", "_capacity_shift_bar", "_capacity_margin_nm")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
                  alpha: float, beta: float, lambda_bar: float, delta_bar: float, n_delta: int, m_lambda: int,
@@ -516,6 +523,10 @@ class TptmAdaptation:
         self.rls = RlsAdapter(params, fn, coeffs, dt_s, rls_x, rls_p)
         self.use_rls = params.method == "rls"
         self.active = False
+        self.implausible = 0              # samples rejected as contradicting physics
+        self._reverse_max_nm = params.reverse_torque_max_nm
+        self._capacity_gain, self._capacity_shift_bar = params.alpha_max, params.beta_min_bar
+        self._capacity_margin_nm = params.capacity_margin_nm
         self._select()
 
     def _select(self) -> None:
@@ -524,8 +535,18 @@ class TptmAdaptation:
         self.beta = source.beta
 
     def step(self, p_t_bar: float, torque_nm: float, data_ok: bool, oil_temp_degc: float = math.nan) -> None:
-        """One tick: actuator model, both adapters; ``active`` = the selected one updated."""
+        """One tick: actuator model, both adapters; ``active`` = the selected one updated.
+
+        A sample that no clutch within the bounds could produce is rejected (counted in
+        ``implausible``), not learned from: torque against the slip direction, or above
+        the largest capacity the bounds allow at the aligned pressure,
+        alpha_max f_n(A[p_t] - beta_min).
+        """
         p_a = self.actuator.step(p_t_bar, oil_temp_degc)
+        if data_ok and not (-self._reverse_max_nm <= torque_nm <= self._capacity_gain * self.fn.value(
+                p_a - self._capacity_shift_bar) + self._capacity_margin_nm):
+            self.implausible += 1
+            data_ok = False
         independent_active = self.independent.step(p_a, torque_nm, data_ok)
         rls_active = self.rls.step(p_a, torque_nm, data_ok)
         self.active = rls_active if self.use_rls else independent_active
