@@ -46,6 +46,8 @@ FLOAT_SPECIALS = (math.nan, math.inf, -math.inf, 5e-324, -0.0, 3.4e38, 1e-45)
 
 
 class _Clock:
+    real_time = False
+
     def __init__(self) -> None:
         self.t = 0.0
 

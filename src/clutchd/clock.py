@@ -30,6 +30,9 @@ TFD_CLOEXEC = os.O_CLOEXEC
 
 
 class Clock(Protocol):
+    # True: a blocking call costs time on this clock (the loop must hand it to a thread)
+    real_time: bool
+
     def now(self) -> float: ...
 
     async def sleep_until(self, t_s: float) -> None: ...
@@ -60,6 +63,8 @@ class MonotonicClock:
     Several tasks may sleep at once: the wake-ups wait in a heap and the timerfd
     is armed for the earliest.
     """
+
+    real_time = True
 
     def __init__(self, use_timerfd: bool = True):
         self._libc = _load_timerfd() if use_timerfd else None
@@ -133,6 +138,8 @@ class MonotonicClock:
 
 class SimClock:
     """Deterministic simulated time shared by registered asyncio participants."""
+
+    real_time = False        # time stands still while a participant runs
 
     def __init__(self, t0_s: float = 0.0):
         self._now = t0_s

@@ -31,6 +31,8 @@ from clutchd.service import FAULT_FLAG_BUS, FAULT_FLAG_DATA, Service
 class ManualClock:
     """A clock the test sets; nothing sleeps on it (ticks are called directly)."""
 
+    real_time = False
+
     def __init__(self) -> None:
         self.t = 0.0
 

@@ -38,7 +38,9 @@ tick (``begin_tick`` / ``send`` / ``end_tick``). States:
             error (a dead bus object, EIO, ENODEV, a reader thread that ended)
             closes the bus after ``reopen_after_s`` of failing (at once for a dead
             reader)
-  closed    no bus; reopened through ``opener`` at the retry time. The wait starts
+  closed    no bus; reopened through ``opener`` at the retry time (in a worker thread
+            where the clock is real time: a driver may take seconds to open, the
+            ticks go on meanwhile without a bus). The wait starts
             at ``backoff_min_s`` and doubles per close that was not followed by a
             recovery, up to ``backoff_max_s``. A reopened bus sends nothing until it
             has received a data frame: a controller that is bus-off takes frames into
@@ -329,8 +331,10 @@ class BusLink:
                  mode: Literal["auto", "poll"] = "auto", clock: Callable[[], float] | None = None,
                  opener: Opener | None = None, filters: list[dict] | None = None,
                  reopen_after_s: float = 0.2, backoff_min_s: float = 0.1,
-                 backoff_max_s: float = 2.0) -> None:
+                 backoff_max_s: float = 2.0, open_in_thread: bool = True) -> None:
         self.bus: can.BusABC | None = bus
+        self._open_in_thread = open_in_thread
+        self._opening: asyncio.Future | None = None    # a reopen running in a worker thread
         self._on_frame = on_frame
         self._opener = opener if opener is not None else reopener(bus)
         self._same_bus = bus if self._opener is None else None   # "reopened" when there is no opener
@@ -371,6 +375,9 @@ class BusLink:
     def stop(self) -> None:
         """Stop receiving; shut down a bus the link opened itself (the caller owns the first)."""
         self.receiver.stop()
+        if self._opening is not None:           # a reopen still running: close what it opens
+            self._opening.add_done_callback(_shutdown_opened)
+            self._opening = None
         if self._owned and self.bus is not None:
             _shutdown_quietly(self.bus)
             self.bus = None
@@ -380,9 +387,14 @@ class BusLink:
     def begin_tick(self, t_s: float) -> None:
         """Reopen when due, take the frames waiting (poll mode), notice a dead reader."""
         if self.state == LINK_CLOSED:
-            if t_s < self._retry_at_s:
-                return
-            self._open(t_s)
+            if self._opening is None:
+                if t_s < self._retry_at_s:
+                    return
+                self._opening = self._start_open()
+            if not self._opening.done():
+                return                          # still opening: this tick runs without a bus
+            opening, self._opening = self._opening, None
+            self._open(t_s, opening)
             if self.state == LINK_CLOSED:
                 return
         if self.receiver.mode == "poll":
@@ -512,12 +524,24 @@ class BusLink:
         self._needs_reopen = False
         self._set(LINK_CLOSED, t_s)
 
-    def _open(self, t_s: float) -> None:
+    def _start_open(self) -> asyncio.Future:
+        """Run the opener: in a worker thread, or here where blocking costs no time (a simulated
+        clock); without an opener the same bus object is "reopened"."""
+        if self._opener is not None and self._open_in_thread:
+            return self._loop.run_in_executor(None, self._opener)
+        done = self._loop.create_future()
+        try:
+            done.set_result(self._same_bus if self._opener is None else self._opener())
+        except Exception as exc:  # noqa: BLE001 - drivers raise their own types
+            done.set_exception(exc)
+        return done
+
+    def _open(self, t_s: float, opening: asyncio.Future) -> None:
         if self._opener is None:
             bus = self._same_bus
         else:
             try:
-                bus = self._opener()
+                bus = opening.result()
             except Exception as exc:  # noqa: BLE001 - drivers raise their own types
                 self.open_failed += 1
                 self.last_error = f"open: {type(exc).__name__}: {exc}"
@@ -545,6 +569,11 @@ class BusLink:
             self.bus.flush_tx_buffer()
         except (NotImplementedError, can.CanError, OSError, AttributeError):
             pass
+
+
+def _shutdown_opened(opening: asyncio.Future) -> None:
+    if not opening.cancelled() and opening.exception() is None and opening.result() is not None:
+        _shutdown_quietly(opening.result())
 
 
 def _shutdown_quietly(bus: can.BusABC) -> None:
