@@ -35,6 +35,11 @@ TRACKING_RMS_MAX_NM = 6.0
 # The learned map's torque error at the held torques, after engagement 5, is at most this
 # fraction of the nominal map's at the start (both against the truth of that moment).
 MAP_ERROR_MAX_FRACTION = 0.5
+# The shift beta after engagement 5 (tests/hil: 0.05 bar after 10). Nominal starts 0.22 bar
+# off; measured here +0.036-0.039 bar. Twice the in-process bound: half the engagements, and
+# the skipped ticks. alpha is not bounded on its own: after 5 engagements it is still moving
+# through the alpha-beta valley (+4-5 % from +8.7 %), which the map error above covers.
+BETA_MAX_ERROR_BAR = 0.10
 
 
 def figures(run):
@@ -84,6 +89,7 @@ def assert_control_quality(f):
     assert f["estimate_rms_nm"] <= ESTIMATE_RMS_MAX_NM
     assert f["tracking_rms_nm"] <= TRACKING_RMS_MAX_NM
     assert f["map_error_end_nm"] <= MAP_ERROR_MAX_FRACTION * f["map_error_start_nm"]
+    assert abs(f["beta_error_end_bar"]) <= BETA_MAX_ERROR_BAR
 
 
 def test_two_process_hil_meets_the_control_figures(baseline):
