@@ -54,6 +54,9 @@ class _Clock:
     def now(self) -> float:
         return self.t
 
+    def frame_time(self, stamp_s: float) -> float:
+        return self.t
+
     async def sleep_until(self, t_s: float) -> None:  # never awaited: ticks are called directly
         self.t = t_s
 

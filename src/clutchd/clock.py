@@ -27,6 +27,9 @@ CLOCK_MONOTONIC = 1
 TFD_TIMER_ABSTIME = 1
 TFD_NONBLOCK = os.O_NONBLOCK
 TFD_CLOEXEC = os.O_CLOEXEC
+# A frame is handed over within a tick or two of its reception: an older bus stamp is on
+# another time base (a device's own clock), not a frame that old.
+FRAME_STAMP_MAX_AGE_S = 1.0
 
 
 class Clock(Protocol):
@@ -34,6 +37,10 @@ class Clock(Protocol):
     real_time: bool
 
     def now(self) -> float: ...
+
+    def frame_time(self, stamp_s: float) -> float:
+        """When a frame with the bus's own timestamp ``stamp_s`` was received, on this clock."""
+        ...
 
     async def sleep_until(self, t_s: float) -> None: ...
 
@@ -83,6 +90,14 @@ class MonotonicClock:
 
     def now(self) -> float:
         return time.monotonic()
+
+    def frame_time(self, stamp_s: float) -> float:
+        """The bus's stamp (wall clock: the kernel's SO_TIMESTAMP on socketcan, the sender's
+        ``time.time()`` on python-can's virtual bus) moved onto the monotonic clock. A stamp
+        on another base (device time, none at all) or from the future reads as now."""
+        now = time.monotonic()
+        t_s = stamp_s + (now - time.time())
+        return t_s if now - FRAME_STAMP_MAX_AGE_S <= t_s <= now else now
 
     def _arm(self, t_s: float) -> bool:
         sec = int(t_s)
@@ -149,6 +164,12 @@ class SimClock:
 
     def now(self) -> float:
         return self._now
+
+    def frame_time(self, stamp_s: float) -> float:
+        """The simulated buses stamp frames with simulated time; a stamp from the future or
+        on another base reads as now (as on the monotonic clock)."""
+        now = self._now
+        return stamp_s if now - FRAME_STAMP_MAX_AGE_S <= stamp_s <= now else now
 
     def register(self) -> None:
         """A task that will drive its timing through this clock."""

@@ -167,7 +167,8 @@ class Service:
         self.inputs = self.pipeline.inputs
         sup = cfg.supervision
         self.link = BusLink(bus, self._on_frame, plan.tx_keys, mode=rx_mode or cfg.loop.rx_mode,
-                            clock=clock.now, opener=opener, filters=self.parser.filters(own_ids=True),
+                            clock=clock.now, frame_time=clock.frame_time, opener=opener,
+                            filters=self.parser.filters(own_ids=True),
                             reopen_after_s=sup.reopen_after_s, backoff_min_s=sup.reopen_backoff_min_s,
                             backoff_max_s=sup.reopen_backoff_max_s, open_in_thread=clock.real_time)
         self.fault_flags = FaultFlags(sup.fault_flag_hold_s)

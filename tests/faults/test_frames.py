@@ -39,6 +39,9 @@ class ManualClock:
     def now(self) -> float:
         return self.t
 
+    def frame_time(self, stamp_s: float) -> float:
+        return self.t
+
     async def sleep_until(self, t_s: float) -> None:  # pragma: no cover - never awaited here
         self.t = t_s
 

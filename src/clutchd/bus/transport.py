@@ -11,9 +11,10 @@ Receiving, three ways, all ending in ``callback(t_s, frame_key, data, is_error_f
           the simulated clock, where it makes reception deterministic.
 Exceptions from ``recv`` are caught, counted and passed to ``on_error`` (python-can's
 Notifier would otherwise log them at debug level or end its thread silently).
-``t_s`` is ``clock()`` at reception if a clock is given (live: the loop's monotonic
-clock, to compare with tick times), else the message's own timestamp (simulation
-with ``preserve_timestamps=True``: the plant stamps frames with sim time).
+``t_s`` is the frame's reception time: ``frame_time(msg.timestamp)`` where given (the
+service: the bus's own stamp on the loop's clock, so that a frame drained at a tick
+keeps the instant it arrived, which the alignment of speeds to the tick needs), else
+``clock()`` at delivery, else the message's own timestamp.
 On a bus opened with ``receive_own_messages`` (python-can's virtual one), a frame
 marked ``is_rx`` False is our own echo: counted and not delivered, so that any frame
 on clutchd's own IDs that does reach the parser was sent by another node. On
@@ -166,7 +167,8 @@ class Receiver:
     def __init__(self, bus: can.BusABC, callback: FrameCallback,
                  mode: Literal["auto", "poll"] = "auto", clock: Callable[[], float] | None = None,
                  on_error: ErrorCallback = _log_error,
-                 max_frames_per_drain: int = DEFAULT_MAX_FRAMES_PER_DRAIN) -> None:
+                 max_frames_per_drain: int = DEFAULT_MAX_FRAMES_PER_DRAIN,
+                 frame_time: Callable[[float], float] | None = None) -> None:
         self._bus = bus
         self._callback = callback
         self.mode = mode
@@ -174,6 +176,7 @@ class Receiver:
         # socketcan it also marks every frame sent by another socket of this host.
         self._echoes = bool(getattr(bus, "receive_own_messages", False))
         self._clock = clock
+        self._frame_time = frame_time
         self._on_error = on_error
         self._max_frames = max_frames_per_drain
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -251,7 +254,10 @@ class Receiver:
             return
         self.received += 1
         key = msg.arbitration_id | EXTENDED_FLAG if msg.is_extended_id else msg.arbitration_id
-        t_s = self._clock() if self._clock is not None else msg.timestamp
+        if self._frame_time is not None:
+            t_s = self._frame_time(msg.timestamp)
+        else:
+            t_s = self._clock() if self._clock is not None else msg.timestamp
         self._callback(t_s, key, msg.data, msg.is_error_frame)
 
     def report_error(self, exc: BaseException) -> None:
@@ -329,6 +335,7 @@ class BusLink:
 
     def __init__(self, bus: can.BusABC, on_frame: FrameCallback, allowed_keys: Iterable[int], *,
                  mode: Literal["auto", "poll"] = "auto", clock: Callable[[], float] | None = None,
+                 frame_time: Callable[[float], float] | None = None,
                  opener: Opener | None = None, filters: list[dict] | None = None,
                  reopen_after_s: float = 0.2, backoff_min_s: float = 0.1,
                  backoff_max_s: float = 2.0, open_in_thread: bool = True) -> None:
@@ -342,7 +349,8 @@ class BusLink:
         self._reopen_after_s = reopen_after_s
         self._backoff_min_s = backoff_min_s
         self._backoff_max_s = backoff_max_s
-        self.receiver = Receiver(bus, self._deliver, mode=mode, clock=clock, on_error=self._rx_error)
+        self.receiver = Receiver(bus, self._deliver, mode=mode, clock=clock, on_error=self._rx_error,
+                                 frame_time=frame_time)
         self.transmitter = Transmitter(bus, allowed_keys, clock=clock)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._owned = False               # the link opened the current bus (and shuts it down)
