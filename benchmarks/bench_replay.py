@@ -5,8 +5,8 @@ frame at its 10 ms period plus CCU_1 (7 frames per 10 ms, 2.52 million lines
 per hour; ``tests/replay/logsynth.py``), then in the same run:
 
   replay      ``clutchd replay``'s per-log function: read, parse, E2E, control
-              core, output gate, applied-pressure tap, CSV        goal >= 300x real time
-              (helpers "auto", then the other choice: reading and CSV formatting
+              core, output gate, applied pressure (CCU_1), CSV    goal >= 300x real time
+              (helpers "auto", then once the other choice: reading and CSV formatting
               in processes beside it, which pay only with a free core; CPU times
               of both processes are printed, the wall time depends on the load)
   bare loop   python-can's reader + cantools' decode_message of every frame,
@@ -16,7 +16,11 @@ per hour; ``tests/replay/logsynth.py``), then in the same run:
               ``--breakdown-minutes`` with timing wrappers (their own cost subtracted)
   real log    frames per second replayed on shared/data/real's RAV4 log (if present)
 
-Run: python benchmarks/bench_replay.py [--minutes 60] [--breakdown-minutes 10]
+Replay and bare loop run alternately ``--repeat`` times and the best of each is
+compared (on a shared machine a single run says more about the load than about
+the code; the CPU time of replay's own process is printed beside the wall time).
+
+Run: python benchmarks/bench_replay.py [--minutes 60] [--breakdown-minutes 10] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -144,11 +148,10 @@ def breakdown(path: Path, cfg, plan) -> None:
             pipeline = replayer.pipeline
             meters = {"update": Meter(pipeline.parser.update), "snapshot": Meter(pipeline.parser.snapshot),
                       "step": Meter(pipeline.controller.step), "gate": Meter(pipeline.gate.apply),
-                      "tap": Meter(tap_.value), "csv": Meter(sink.flush)}
+                      "csv": Meter(sink.flush)}
             pipeline.parser = _Proxy(pipeline.parser, update=meters["update"], snapshot=meters["snapshot"])
             pipeline.controller = _Proxy(pipeline.controller, step=meters["step"])
             pipeline.gate = _Proxy(pipeline.gate, apply=meters["gate"])
-            tap_.value = meters["tap"]
             sink.flush = meters["csv"]
         t0 = time.perf_counter()
         for batch in batches:
@@ -164,10 +167,9 @@ def breakdown(path: Path, cfg, plan) -> None:
     rows = [
         ("read + parse the log (logio)", t_read, frames, "frame"),
         ("parser.update (decode, E2E, bucket)", nets["update"], frames, "frame"),
-        ("parser.snapshot", nets["snapshot"], ticks, "tick"),
+        ("parser.snapshot (+ applied pressure)", nets["snapshot"], ticks, "tick"),
         ("controller.step (core)", nets["step"], ticks, "tick"),
         ("gate.apply", nets["gate"], ticks, "tick"),
-        ("applied-pressure tap snapshot", nets["tap"], ticks, "tick"),
         ("CSV formatting (writer process if long)", nets["csv"], ticks, "tick"),
         ("replay's own loop (timeline, dispatch)", t_metered - wrappers_s - sum(nets.values()), frames, "frame"),
     ]
@@ -185,10 +187,20 @@ def breakdown(path: Path, cfg, plan) -> None:
           f"{pipeline_s * 3600 / seconds_of_log:.2f} s/h")
 
 
+def replay_run(log: Path, out_dir: Path, cfg, plan, helpers: str) -> tuple[float, float, float, bool]:
+    """One replay of ``log``: (wall s, CPU s of this process, CPU s of its helpers, helpers used)."""
+    options = replay.Options(out_dir=out_dir, helpers=helpers)
+    c0, k0 = time.process_time(), _children_cpu_s()
+    t, result = timed("replay", replay.replay_log, log, cfg, plan, None, options, "hour")
+    return t, time.process_time() - c0, _children_cpu_s() - k0, result.summary["helper_processes"]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=60.0, help="length of the generated log")
     ap.add_argument("--breakdown-minutes", type=float, default=10.0)
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="replay and bare loop alternately this many times; the best of each is compared")
     ap.add_argument("--skip-bare", action="store_true", help="skip the python-can + cantools loops")
     args = ap.parse_args()
     cfg = config_mod.load()
@@ -196,37 +208,44 @@ def main() -> None:
     duration_s = args.minutes * 60.0
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "hour.log"
+        out_dir = Path(tmp) / "out"
         t_gen, lines = timed("generate", synth_log, log, duration_s)
         print(f"generated {lines} frames ({duration_s:.0f} s of log, {log.stat().st_size / 1e6:.0f} MB) "
-              f"in {t_gen:.1f} s")
-        for helpers in ("auto", "never", "always"):
-            options = replay.Options(out_dir=Path(tmp) / "out", helpers=helpers)
-            c0, k0 = time.process_time(), _children_cpu_s()
-            t, result = timed("replay", replay.replay_log, log, cfg, plan, None, options, "hour")
-            cpu, kids = time.process_time() - c0, _children_cpu_s() - k0
-            used = result.summary["helper_processes"]
-            if helpers == "auto":
-                t_replay, auto_used, cpu_auto = t, used, cpu
-            elif used == auto_used:
-                continue          # the same as the auto run
-            x = duration_s / t
-            label = f"replay, helpers {helpers} ({'with' if used else 'no'} helper processes)"
-            print(f"{label:48s} {t:6.2f} s  {x:5.0f}x real time  {lines / t / 1e3:5.0f} kframes/s  "
-                  f"CPU: replay {cpu:5.2f} s, helpers {kids:5.2f} s   "
-                  f"(goal >= {GOAL_X_REAL_TIME:.0f}x: {'OK' if x >= GOAL_X_REAL_TIME else 'MISSED'})")
+              f"in {t_gen:.1f} s; replay (helpers auto) and the bare loop alternately, {args.repeat}x:")
+        runs, bares = [], []
+        for _ in range(max(args.repeat, 1)):
+            runs.append(replay_run(log, out_dir, cfg, plan, "auto"))
+            if not args.skip_bare:
+                c0 = time.process_time()
+                t_bare, n = timed("bare", bare_loop, log)
+                bares.append((t_bare, time.process_time() - c0))
+        print("  replay wall s: " + " ".join(f"{r[0]:.2f}" for r in runs)
+              + ("   bare loop wall s: " + " ".join(f"{b[0]:.2f}" for b in bares) if bares else ""))
+        t_replay, _, kids, auto_used = min(runs)
+        x = duration_s / t_replay
+        label = f"replay, helpers auto ({'with' if auto_used else 'no'} helper processes), best"
+        print(f"{label:54s} {t_replay:6.2f} s  {x:5.0f}x real time  {lines / t_replay / 1e3:5.0f} kframes/s  "
+              f"CPU: replay {min(r[1] for r in runs):5.2f} s, helpers {kids:5.2f} s   "
+              f"(goal >= {GOAL_X_REAL_TIME:.0f}x = {duration_s / GOAL_X_REAL_TIME:.1f} s: "
+              f"{'OK' if x >= GOAL_X_REAL_TIME else 'MISSED'})")
+        other = "never" if auto_used else "always"
+        t, cpu, kids, used = replay_run(log, out_dir, cfg, plan, other)
+        label = f"replay, helpers {other} ({'with' if used else 'no'} helper processes), once"
+        print(f"{label:54s} {t:6.2f} s  {duration_s / t:5.0f}x real time  {lines / t / 1e3:5.0f} kframes/s  "
+              f"CPU: replay {cpu:5.2f} s, helpers {kids:5.2f} s")
+        if bares:
+            t_bare, cpu_bare = min(bares)
+            cpu_replay = min(r[1] for r in runs)
+            print(f"bare python-can + cantools, best {t_bare:6.2f} s  {duration_s / t_bare:6.0f}x real time  "
+                  f"CPU {cpu_bare:5.2f} s  (goal: replay no slower: "
+                  f"{'OK' if t_replay <= t_bare else 'MISSED'}, replay at {t_bare / t_replay:.2f}x its speed; "
+                  f"CPU of replay's process {cpu_replay / cpu_bare:.2f}x the bare loop's)")
         keys = replay.used_keys(plan, replay.applied_pressure_tap(cfg, plan))
         t_ours, n = timed("ours", clutchd_reader, log, keys)
         print(f"clutchd candump reader     {t_ours:6.2f} s  {t_ours / n * 1e6:5.2f} us/frame")
         if not args.skip_bare:
             t_pc, n = timed("python-can", python_can_reader, log)
             print(f"python-can reader alone    {t_pc:6.2f} s  {t_pc / n * 1e6:5.2f} us/frame")
-            c0 = time.process_time()
-            t_bare, n = timed("bare", bare_loop, log)
-            cpu_bare = time.process_time() - c0
-            print(f"bare python-can + cantools {t_bare:6.2f} s  {duration_s / t_bare:6.0f}x real time  "
-                  f"CPU {cpu_bare:5.2f} s  (replay, helpers auto: "
-                  f"{'no slower: OK' if t_replay <= t_bare else 'SLOWER: MISSED'}, {t_bare / t_replay:.2f}x its "
-                  f"speed; CPU of replay's process {cpu_auto / cpu_bare:.2f}x the bare loop's)")
         part = Path(tmp) / "part.log"
         synth_log(part, args.breakdown_minutes * 60.0)
         breakdown(part, cfg, plan)
@@ -236,10 +255,12 @@ def main() -> None:
         field_plan, _ = config_mod.compile(field)
         with tempfile.TemporaryDirectory() as tmp:
             options = replay.Options(out_dir=Path(tmp), channel="can0")
-            t_real, result = timed("real", replay.replay_log, real_log, field, field_plan, None, options, "rav4")
+            t_real, result = min((timed("real", replay.replay_log, real_log, field, field_plan, None, options,
+                                        "rav4") for _ in range(max(args.repeat, 1))), key=lambda r: r[0])
         records = result.summary["log"]["records"]
-        print(f"\nreal log (RAV4, can0 of 2 channels): {records} frames in {t_real:.2f} s = "
-              f"{records / t_real / 1e3:.0f} kframes/s, {result.summary['duration_s'] / t_real:.0f}x real time")
+        print(f"\nreal log (RAV4, can0 of 2 channels), best of {max(args.repeat, 1)}: {records} frames in "
+              f"{t_real:.2f} s = {records / t_real / 1e3:.0f} kframes/s, "
+              f"{result.summary['duration_s'] / t_real:.0f}x real time")
     else:
         print(f"\nreal log: not found at {real_log}")
 

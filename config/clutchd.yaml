@@ -27,78 +27,91 @@ mapping:
       combine: mean
       unit: rpm
       required: true
+      extrapolate: true
     eng_torque_nom:
       signal: EMS_1.EngTorqueNom
       signals: []
       combine: mean
       unit: Nm
       required: true
+      extrapolate: false
     mot_speed:
       signal: MCU_1.MotSpeed
       signals: []
       combine: mean
       unit: rpm
       required: true
+      extrapolate: true
     mot_torque:
       signal: MCU_1.MotTorque
       signals: []
       combine: mean
       unit: Nm
       required: false
+      extrapolate: false
     trans_in_speed:
       signal: TCU_1.TransInSpeed
       signals: []
       combine: mean
       unit: rpm
       required: false
+      extrapolate: true
     gear:
       signal: TCU_1.GearActual
       signals: []
       combine: mean
       unit: ''
       required: false
+      extrapolate: false
     shift_active:
       signal: TCU_1.ShiftActive
       signals: []
       combine: mean
       unit: ''
       required: false
+      extrapolate: false
     wheel_speed:
       signal: ESC_1.WheelSpeed
       signals: []
       combine: mean
       unit: rpm
       required: false
+      extrapolate: true
     piston_pos:
       signal: ECA_1.PistonPos
       signals: []
       combine: mean
       unit: mm
       required: false
+      extrapolate: false
     piston_press:
       signal: ECA_1.PistonPress
       signals: []
       combine: mean
       unit: bar
       required: false
+      extrapolate: false
     oil_temp:
       signal: ECA_1.OilTemp
       signals: []
       combine: mean
       unit: degC
       required: false
+      extrapolate: false
     clutch_torque_req:
       signal: HCU_1.ClutchTorqueReq
       signals: []
       combine: mean
       unit: Nm
       required: true
+      extrapolate: false
     clutch_mode_req:
       signal: HCU_1.ClutchModeReq
       signals: []
       combine: mean
       unit: ''
       required: true
+      extrapolate: false
   outputs:
     target_pressure:
       signal: CCU_1.TargetPistonPress
@@ -196,6 +209,7 @@ mapping:
       timeout_s: 0.0
   wheel_radius_m: 0.317
   allow_unmapped: false
+  extrapolate_max_periods: 2.0
 validity:
   timeout_periods: 10.0
   bad_frame_weight: 2
@@ -344,7 +358,11 @@ control:
     l_max: 2.0
     ratio_gate: 2.0
     avg_periods: 20
+    outlier_rel: 0.75
+    outlier_min_periods: 10
+    outlier_max_in_row: 5
     observer_uses: averaged
+    w_m_weight: 0.8
     deriv_filter_hz: 5.0
     filter_settle_s: 0.3
     speed_abs_max_rad_s: 1500.0

@@ -24,7 +24,9 @@ mapping:
   allow_unmapped: true     # a partial log: no motor, no clutch actuator, no hybrid controller
   wheel_radius_m: 0.362    # 225/65 R17: 17 in / 2 + 0.65 x 225 mm
   inputs:
-    eng_speed:      {signal: ENGINE_RPM.RPM, unit: rpm, required: true}
+    # the latest value at each tick, as the ECU reported it (this log has no transmission
+    # speeds for N10, which is what extrapolating the speeds to the tick is for)
+    eng_speed:      {signal: ENGINE_RPM.RPM, unit: rpm, required: true, extrapolate: false}
     eng_torque_nom: {signal: GAS_PEDAL.ETQREAL, unit: Nm, required: true}
     # front wheels, km/h at the tyre -> wheel speed w_w = v / r_w
     wheel_speed:    {signal: "", signals: [WHEEL_SPEEDS.WHEEL_SPEED_FL, WHEEL_SPEEDS.WHEEL_SPEED_FR],

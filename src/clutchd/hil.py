@@ -31,6 +31,7 @@ from clutchd.sim.scenario import Scenario
 
 _channels = itertools.count()
 WAKE_LEAD_S = 1e-6  # batched wake-ups fall this much before clutchd's tick, never after it
+STAMP_DECIMALS = 6   # SO_TIMESTAMP and candump logs: microseconds
 
 
 class CandumpRecorder:
@@ -89,14 +90,17 @@ async def run_vehicle(vehicle: VirtualVehicle, bus: can.BusABC, clock: Clock,
         rx.drain()
         vehicle.step_to(max(t_wake, clock.now() - t0))
         for arbitration_id, data, ts in vehicle.frames_due():
-            msg.arbitration_id, msg.data, msg.timestamp = arbitration_id, data, t0 + ts
+            # stamped to the microsecond, as the kernel stamps a received frame (and a
+            # candump log keeps it): a replay of the recording sees the same instants
+            stamp_s = round(t0 + ts, STAMP_DECIMALS)
+            msg.arbitration_id, msg.data, msg.timestamp = arbitration_id, data, stamp_s
             try:
                 bus.send(msg, timeout=0.0)
             except (can.CanError, OSError):
                 vehicle.counters["bus_send_failed"] = vehicle.counters.get("bus_send_failed", 0) + 1
                 continue
             if record is not None:
-                record(t0 + ts, arbitration_id, data)
+                record(stamp_s, arbitration_id, data)
 
 
 @dataclass

@@ -7,11 +7,14 @@ Formats, recognised by content (not by suffix), each also gzip-compressed:
   asc      Vector ASCII, through python-can's ``ASCReader``
   blf      Vector binary, through python-can's ``BLFReader``
 
-candump is read by a parser of our own (``bytes.split``, ``int(x, 16)``,
-``binascii.unhexlify``) because python-can's ``CanutilsLogReader`` costs about
-4 us per line, which alone is most of the replay budget of a long log
-(``benchmarks/bench_replay.py`` measures both); on well-formed lines it yields
-exactly what python-can's reader yields (``tests/replay/test_replay_logio.py``).
+candump is read by a parser of our own because python-can's
+``CanutilsLogReader`` costs about 4 us per line, which alone is most of the
+replay budget of a long log (``benchmarks/bench_replay.py`` measures both): a
+chunk of plain records is split into fields with one ``bytes.split`` (IDs and
+channels looked up once, ``binascii.unhexlify``, ``float``), about 0.6 us per
+line; a chunk with anything else is read line by line, each problem with its
+line. On well-formed lines it yields exactly what python-can's reader yields
+(``tests/replay/test_replay_logio.py``).
 ``engine="python-can"`` uses python-can's reader instead. ``read_log_prefetched``
 runs the reading in a second process, for long logs.
 
@@ -366,13 +369,18 @@ def iter_frames(path: str | Path, wanted: Container[int] | None = None, channel:
 
 def _candump_fast(stream: BinaryIO, raw: BinaryIO, report: ReadReport, wanted: Container[int] | None,
                   matches: Callable[[Any], bool]) -> Iterator[Batch]:
-    """candump -l lines, parsed like python-can's CanutilsLogReader, one batch per chunk."""
+    """candump -l lines, parsed like python-can's CanutilsLogReader, one batch per chunk.
+
+    Each chunk of complete lines goes through ``_chunk_records`` (the whole chunk
+    split at once) and, if that finds anything but plain records, through
+    ``_line_records`` (line by line, every problem with its line number); both
+    give the same frames and counts (``tests/replay/test_replay_logio.py``).
+    """
+    ids: dict[bytes, int] = {}
     channel_ok: dict[bytes, bool] = {}
-    unknown = report.unknown_ids
     rest = b""
     skipping_long_line = False
     line_no = 0
-    unhexlify = binascii.unhexlify
     while True:
         try:
             chunk = stream.read(CHUNK_BYTES)
@@ -380,91 +388,196 @@ def _candump_fast(stream: BinaryIO, raw: BinaryIO, report: ReadReport, wanted: C
             report.ended_early = f"offset {raw.tell()}: read error ({exc})"
             chunk = b""
         if not chunk:
-            lines = [rest] if rest and not skipping_long_line else []
+            body = rest if rest and not skipping_long_line else b""
             rest = b""
         else:
-            lines = chunk.split(b"\n")
+            data = rest + chunk
             if skipping_long_line:
-                if len(lines) == 1:          # still inside the over-long line
+                end = chunk.find(b"\n")
+                if end < 0:                  # still inside the over-long line
                     report.bytes_read = raw.tell()
                     continue
-                lines[0] = b""               # its end; it was reported when it began
+                line_no += 1                 # its end; it was reported when it began
+                data = chunk[end + 1:]
                 skipping_long_line = False
-            else:
-                lines[0] = rest + lines[0]
-            rest = lines.pop()
+            cut = data.rfind(b"\n") + 1
+            body, rest = data[:cut], data[cut:]
             if len(rest) > MAX_LINE_BYTES:
                 report.records += 1
-                report.problem(str(line_no + len(lines) + 1), f"line longer than {MAX_LINE_BYTES} bytes")
+                report.problem(str(line_no + body.count(b"\n") + 1), f"line longer than {MAX_LINE_BYTES} bytes")
                 rest = b""
                 skipping_long_line = True
-        batch: Batch = []
-        append = batch.append
-        records = other = errors = remote = 0
-        for i, line in enumerate(lines, line_no + 1):
-            parts = line.split()
-            n = len(parts)
-            if n != 3:
-                if not n:
-                    continue
-                if n != 4 or parts[3] not in _DIRECTIONS:
-                    records += 1
-                    report.problem(str(i), "not a candump -l record: (TIME) CHANNEL ID#DATA [R|T]")
-                    continue
-            records += 1
-            id_hex, sep, data_hex = parts[2].partition(b"#")
-            try:
-                can_id = int(id_hex, 16)
-                if len(id_hex) > STANDARD_ID_DIGITS:
-                    if can_id & CAN_ERR_FLAG and can_id & CAN_ERR_BUSERROR:
-                        errors += 1      # python-can's reader gives error frames no channel
-                        continue
-                    key = (can_id & CAN_EFF_MASK) | EXTENDED_FLAG
-                else:
-                    key = can_id
-                ok = channel_ok.get(parts[1])
-                if ok is None:
-                    ok = channel_ok[parts[1]] = matches(_candump_channel(parts[1]))
-                if not ok:
-                    other += 1
-                    continue
-                if not sep:
-                    raise ValueError("no '#' between ID and data")
-                if wanted is not None and key not in wanted:
-                    count = unknown.get(key)
-                    if count is None:
-                        unknown[key] = 1
-                        report.unknown_first[key] = f"{report.path}:{i}"
-                    else:
-                        unknown[key] = count + 1
-                    continue
-                first = data_hex[:1]
-                if first == b"#":                 # CAN FD: ##<flags><data>
-                    data_hex = data_hex[2:]
-                    first = data_hex[:1]
-                if first in _REMOTE:
-                    remote += 1
-                    continue
-                data = unhexlify(data_hex)
-                t_s = float(parts[0][1:-1])
-                if not -MAX_TIMESTAMP_S <= t_s <= MAX_TIMESTAMP_S:   # also NaN
-                    raise ValueError(f"timestamp {t_s} out of range")
-            except ValueError as exc:
-                report.problem(str(i), f"bad record ({exc})")
-                continue
-            append((t_s, key, data))
-        line_no += len(lines)
-        report.records += records
-        report.other_channel += other
-        report.error_frames += errors
-        report.remote_frames += remote
-        report.frames += len(batch)
-        report.bytes_read = raw.tell()
-        if batch:
-            yield batch
+        if body:
+            n_lines = body.count(b"\n") + (not body.endswith(b"\n"))
+            done = _chunk_records(body, n_lines, line_no, ids, channel_ok, wanted, matches, report)
+            if done is None:
+                lines = body.split(b"\n")
+                if body.endswith(b"\n"):
+                    lines.pop()              # after the last newline: no line
+                done = _line_records(lines, line_no, ids, channel_ok, wanted, matches, report)
+            batch, records, other, errors, remote = done
+            line_no += n_lines
+            report.records += records
+            report.other_channel += other
+            report.error_frames += errors
+            report.remote_frames += remote
+            report.frames += len(batch)
+            report.bytes_read = raw.tell()
+            if batch:
+                yield batch
+        else:
+            report.bytes_read = raw.tell()
         if not chunk:
             break
     report.channels = sorted(str(_candump_channel(c)) for c in channel_ok)
+
+
+_ERROR_FRAME = -1               # ``ids`` value of an error frame's ID field
+_LINE_END = b"|"                # marks the line ends in ``_chunk_records``' token list
+_DIRECTION_ENDS = (b" R\n", b" T\n")
+
+
+def _frame_key(id_hex: bytes) -> int:
+    """The frame key of a candump ID field, or _ERROR_FRAME (ValueError if not hex)."""
+    can_id = int(id_hex, 16)
+    if len(id_hex) > STANDARD_ID_DIGITS:
+        if can_id & CAN_ERR_FLAG and can_id & CAN_ERR_BUSERROR:
+            return _ERROR_FRAME      # python-can's reader gives error frames no channel
+        return (can_id & CAN_EFF_MASK) | EXTENDED_FLAG
+    return can_id
+
+
+def _count_unknown(report: ReadReport, key: int, line: int) -> None:
+    count = report.unknown_ids.get(key)
+    if count is None:
+        report.unknown_ids[key] = 1
+        report.unknown_first[key] = f"{report.path}:{line}"
+    else:
+        report.unknown_ids[key] = count + 1
+
+
+_Records = tuple[Batch, int, int, int, int]     # frames, records, other channel, error, remote
+
+
+def _chunk_records(body: bytes, n_lines: int, line_no: int, ids: dict[bytes, int],
+                   channel_ok: dict[bytes, bool], wanted: Container[int] | None,
+                   matches: Callable[[Any], bool], report: ReadReport) -> _Records | None:
+    """The records of ``body`` (``n_lines`` lines after line ``line_no``) if every line is a
+    plain data frame ``(TIME) CHANNEL ID#HEX`` (a trailing `` R``/`` T`` allowed); else None
+    and nothing counted: ``_line_records`` then reads it line by line.
+
+    One ``split`` of the whole chunk, line ends turned into ``_LINE_END`` tokens:
+    every record must be exactly (time, channel, frame, _LINE_END), so each line has
+    exactly the three fields ``_line_records`` would split it into.
+    """
+    if _LINE_END in body:
+        return None
+    if not body.endswith(b"\n"):
+        body += b"\n"                       # the file's last line
+    if body[:body.find(b"\n") + 1].endswith(_DIRECTION_ENDS):
+        # "... R" / "... T" at a line's end is ignored by _line_records; the lines that
+        # are then not three fields are still found below
+        body = body.replace(b" R\n", b"\n").replace(b" T\n", b"\n")
+    tokens = body.replace(b"\n", b" " + _LINE_END + b" ").split()
+    if len(tokens) != 4 * n_lines:
+        return None
+    batch: Batch = []
+    append = batch.append
+    unhexlify = binascii.unhexlify
+    known_id, known_channel, line_end = ids.get, channel_ok.get, _LINE_END
+    other = errors = 0
+    unknown: list[tuple[int, int]] = []     # (key, line): counted only if the whole chunk is read
+    fields = iter(tokens)
+    try:
+        for time_field, channel, frame, end in zip(fields, fields, fields, fields):
+            if end != line_end:
+                return None
+            id_hex, sep, data_hex = frame.partition(b"#")
+            key = known_id(id_hex)
+            if key is None:
+                key = ids[id_hex] = _frame_key(id_hex)
+            if key == _ERROR_FRAME:
+                errors += 1
+                continue
+            ok = known_channel(channel)
+            if ok is None:
+                ok = channel_ok[channel] = matches(_candump_channel(channel))
+            if not ok:
+                other += 1
+                continue
+            if not sep:
+                return None
+            if wanted is not None and key not in wanted:
+                # this line's number: one per record read before it
+                unknown.append((key, line_no + len(batch) + other + errors + len(unknown) + 1))
+                continue
+            # remote (ID#R) and CAN FD (ID##<flags>...) frames are no hex: ValueError
+            data = unhexlify(data_hex)
+            t_s = float(time_field[1:-1])
+            if not -MAX_TIMESTAMP_S <= t_s <= MAX_TIMESTAMP_S:   # also NaN
+                return None
+            append((t_s, key, data))
+    except ValueError:
+        return None
+    for key, line in unknown:
+        _count_unknown(report, key, line)
+    return batch, n_lines, other, errors, 0
+
+
+def _line_records(lines: list[bytes], line_no: int, ids: dict[bytes, int], channel_ok: dict[bytes, bool],
+                  wanted: Container[int] | None, matches: Callable[[Any], bool],
+                  report: ReadReport) -> _Records:
+    """The records of ``lines`` (after line ``line_no``), one by one; problems are reported."""
+    batch: Batch = []
+    append = batch.append
+    unhexlify = binascii.unhexlify
+    records = other = errors = remote = 0
+    for i, line in enumerate(lines, line_no + 1):
+        parts = line.split()
+        n = len(parts)
+        if n != 3:
+            if not n:
+                continue
+            if n != 4 or parts[3] not in _DIRECTIONS:
+                records += 1
+                report.problem(str(i), "not a candump -l record: (TIME) CHANNEL ID#DATA [R|T]")
+                continue
+        records += 1
+        id_hex, sep, data_hex = parts[2].partition(b"#")
+        try:
+            key = ids.get(id_hex)
+            if key is None:
+                key = ids[id_hex] = _frame_key(id_hex)
+            if key == _ERROR_FRAME:
+                errors += 1
+                continue
+            ok = channel_ok.get(parts[1])
+            if ok is None:
+                ok = channel_ok[parts[1]] = matches(_candump_channel(parts[1]))
+            if not ok:
+                other += 1
+                continue
+            if not sep:
+                raise ValueError("no '#' between ID and data")
+            if wanted is not None and key not in wanted:
+                _count_unknown(report, key, i)
+                continue
+            first = data_hex[:1]
+            if first == b"#":                 # CAN FD: ##<flags><data>
+                data_hex = data_hex[2:]
+                first = data_hex[:1]
+            if first in _REMOTE:
+                remote += 1
+                continue
+            data = unhexlify(data_hex)
+            t_s = float(parts[0][1:-1])
+            if not -MAX_TIMESTAMP_S <= t_s <= MAX_TIMESTAMP_S:   # also NaN
+                raise ValueError(f"timestamp {t_s} out of range")
+        except ValueError as exc:
+            report.problem(str(i), f"bad record ({exc})")
+            continue
+        append((t_s, key, data))
+    return batch, records, other, errors, remote
 
 
 class _LineCounter:

@@ -16,7 +16,7 @@ from clutchd.bus.parser import InputParser, ValidityParams
 from clutchd.core.controller import Controller, ControllerParams
 from clutchd.core.gate import OutputGate
 from clutchd.core.learned import LearnedState
-from clutchd.core.types import NAN, TickInputs, TickOutputs
+from clutchd.core.types import TickInputs, TickOutputs
 
 
 class Pipeline:
@@ -32,14 +32,14 @@ class Pipeline:
         """A received frame into the latest-value store (never raises)."""
         self.parser.update(t_s, arbitration_id, data)
 
-    def step(self, t_s: float, applied_target_pressure_bar: float = NAN) -> TickOutputs:
+    def step(self, t_s: float) -> TickOutputs:
         """One tick at ``t_s``: snapshot, control, gate. Returns the (reused) outputs.
 
-        ``applied_target_pressure_bar``: the target pressure that really drove the
-        clutch when it was not clutchd's own (replay of a log with CCU_1 frames).
+        ``inputs.applied_target_pressure_bar``, the target pressure that really drove
+        the clutch when it was not clutchd's own, is NaN (clutchd's own command acts)
+        unless the plan routes a frame into it: replay of a log with CCU_1 frames.
         """
         self.parser.snapshot(t_s, self.inputs)
-        self.inputs.applied_target_pressure_bar = applied_target_pressure_bar
         return self.gate.apply(self.controller.step(self.inputs))
 
     def learned_state(self) -> LearnedState:

@@ -4,22 +4,26 @@ Time comes from the log. Frame times become integer microseconds after the
 first frame replay uses (every format the readers know stores microseconds),
 so the same log as candump, ASC or BLF gives the same ticks and the same CSV.
 Fixed-step ticks of ``loop.period_s`` are laid on that timeline from the first
-frame to the last; each tick sees, per signal, the latest frame received at or
+frame to the last; each tick sees, per signal, the latest frame received
 before it, through ``Pipeline`` (parser -> controller -> gate), i.e. with the
 same freshness, E2E and validity rules as live:
 
     for each frame, in file order:
-        run every tick strictly before the frame     Pipeline.step(t_tick, p_applied)
+        run every tick at or before the frame        Pipeline.step(t_tick)
         feed the frame                               Pipeline.update(t_frame, id, data)
     run the ticks up to and including the last frame
+
+A frame stamped at a tick's very instant is seen by the next tick, as live: the
+tick scheduled at t runs once t has passed, on what had arrived by then (and a
+command stamped at a tick's instant was computed from that tick's samples).
 
 Open loop. The clutch in the log was driven by whatever target pressure was on
 the bus. When the log holds the frame of clutchd's ``target_pressure`` output
 (CCU_1), that pressure is the ``p_t`` the adapters learn from
-(``Pipeline.step(t, applied_target_pressure_bar=...)``): it is read through an
-``InputParser`` of its own (same E2E, freshness and validity rules), taking a
-CCU_1 frame only at ticks *after* its timestamp, because a command stamped at a
-tick's instant was computed from that tick's samples and acts after it.
+(``TickInputs.applied_target_pressure_bar``): CCU_1 becomes one more received
+frame of the Pipeline's parser (same E2E, freshness and validity rules,
+``AppliedPressureTap``), taken, like every frame, only at ticks after its
+timestamp.
 clutchd's own command is computed and written beside it (``target_pressure``);
 without CCU_1, clutchd's own command is the one used (``applied_pressure`` then
 equals it).
@@ -64,7 +68,7 @@ from clutchd import config as config_mod
 from clutchd import logio, persist
 from clutchd.bus.codec import EXTENDED_FLAG, load_database
 from clutchd.bus.dbcmap import INPUTS, FrameConfig, InputRoute, MappingError, Plan, TxFrame, _rx_frame
-from clutchd.bus.parser import InputParser, ValidityParams
+from clutchd.bus.parser import ValidityParams
 from clutchd.config import Config
 from clutchd.configload import ConfigError
 from clutchd.core.learned import LearnedState
@@ -139,39 +143,37 @@ CSV_UNITS: dict[str, str] = {
 class AppliedPressureTap:
     """The target pressure found in the log (CCU_1), read with the live parser's rules.
 
-    A one-input ``Plan`` over the TX frame that carries ``target_pressure``,
-    routed into ``TickInputs.applied_target_pressure_bar``, so E2E, freshness
+    The TX frame that carries ``target_pressure`` becomes one more received frame
+    of the replay's plan (``extend``), routed into
+    ``TickInputs.applied_target_pressure_bar``: the Pipeline's own parser decodes
+    it and its snapshot samples it with the same E2E, freshness
     (``mapping.frames.<F>.timeout_s`` or ``validity.timeout_periods`` x its cycle
-    time, else x ``loop.period_s``) and the leaky bucket are the parser's own.
+    time, else x ``loop.period_s``) and leaky bucket as every input. Its counters
+    are reported apart (``applied:``), its frame is not one of the mapped inputs.
     """
 
     def __init__(self, tx: TxFrame, message: Any, frame_cfg: FrameConfig | None,
                  validity: ValidityParams, period_s: float) -> None:
         route = next(r for r in tx.outputs if r.name == APPLIED_OUTPUT)
         names = [tx.codec.names[route.index]]
+        # a command is held between frames, never extrapolated
+        held = {"extrapolated": (), "extrapolate_max_periods": 0.0}
         try:
-            rx = _rx_frame(message, names, frame_cfg)
+            self.rx = _rx_frame(message, names, frame_cfg, **held)
         except MappingError:   # no cycle time in the DBC: clutchd sends it every tick
             frame_cfg = replace(frame_cfg or FrameConfig(), timeout_s=validity.timeout_periods * period_s)
-            rx = _rx_frame(message, names, frame_cfg)
+            self.rx = _rx_frame(message, names, frame_cfg, **held)
         # internal = factor * bus + offset, the inverse of the packer's bus = (internal - offset) / factor
-        applied = InputRoute(name="applied_target_pressure", attr="applied_target_pressure_bar",
-                             sources=((0, 0),), factor=route.factor, offset=route.offset,
-                             required=False, request=False)
-        plan = Plan(rx_frames=(rx,), inputs=(applied,), unmapped_inputs=(), unmapped_required=(),
-                    tx_frames=())
+        self._factor, self._offset = route.factor, route.offset
         self.key = tx.key
         self.name = tx.name
-        self.parser = InputParser(plan, validity)
-        self._sample = TickInputs()
 
-    def value(self, t_s: float) -> float:
-        """The applied target pressure at ``t_s`` in bar, NaN if none is usable."""
-        self.parser.snapshot(t_s, self._sample)
-        return self._sample.applied_target_pressure_bar
-
-    def received(self) -> int:
-        return self.parser.counters()[f"{self.name}.received"]
+    def extend(self, plan: Plan) -> Plan:
+        """``plan`` with this frame received and routed into the applied target pressure."""
+        applied = InputRoute(name="applied_target_pressure", attr="applied_target_pressure_bar",
+                             sources=((len(plan.rx_frames), 0),), factor=self._factor, offset=self._offset,
+                             required=False, request=False)
+        return replace(plan, rx_frames=plan.rx_frames + (self.rx,), inputs=plan.inputs + (applied,))
 
 
 def applied_pressure_tap(cfg: Config, plan: Plan) -> AppliedPressureTap | None:
@@ -188,31 +190,56 @@ def applied_pressure_tap(cfg: Config, plan: Plan) -> AppliedPressureTap | None:
 # ------------------------------------------------------------------ the CSV
 
 
-def _needs_indices() -> tuple[tuple[int, tuple[int, ...]], ...]:
-    inputs = {name: i for i, (name, _, _) in enumerate(INPUT_COLUMNS)}
-    outputs = {name: i for i, (name, _, _) in enumerate(OUTPUT_COLUMNS)}
-    return tuple((outputs[o], tuple(inputs[i] for i in ins)) for o, ins in OUTPUT_NEEDS.items())
+# One tick as the replay hands it over: its CSV_COLUMNS values in that order.
+Row = tuple[float | int | bool, ...]
 
 
-_NEEDS = _needs_indices()
+def _row_function() -> Callable[[float, TickOutputs, TickInputs, float], Row]:
+    """``row(t_s, out, inp, applied_pressure_bar)``: a tick's CSV_COLUMNS values, generated
+    from the column tables as one tuple of attribute reads (a third of the time of
+    attrgetters and unpacking, once per tick); the source holds only attribute names of
+    TickOutputs / TickInputs."""
+    values = (["t_s"] + [f"out.{a}" for _, a, _ in OUTPUT_COLUMNS]
+              + ["applied", "out.ctrl_mode", "inp.measurements_valid"]
+              + [f"out.{a}" for _, a, _ in EXTRA_OUTPUT_COLUMNS] + ["inp.request_valid"]
+              + [f"inp.{a}" for _, a, _ in INPUT_COLUMNS])
+    assert len(values) == len(CSV_COLUMNS)
+    namespace: dict[str, Any] = {}
+    exec(compile(f"def row(t_s, out, inp, applied):\n    return ({', '.join(values)})\n", "<replay row>", "exec"),
+         namespace)
+    return namespace["row"]
 
-# One tick as the replay hands it over: (t_s, outputs, applied_pressure_bar, ctrl_mode,
-# inputs_valid, extra outputs, request_valid, inputs), the tuples in OUTPUT_COLUMNS,
-# EXTRA_OUTPUT_COLUMNS and INPUT_COLUMNS order.
-Row = tuple[float, tuple, float, int, bool, tuple, bool, tuple]
+
+_row = _row_function()
+
+
+def _needs_indices() -> tuple[tuple[int, ...], tuple[tuple[int, tuple[int, ...]], ...]]:
+    """Row indices: (every input some estimate needs, ((estimate, its inputs), ...))."""
+    column = {name: i for i, name in enumerate(CSV_COLUMNS)}
+    needs = tuple((column[o], tuple(column[i] for i in ins)) for o, ins in OUTPUT_NEEDS.items())
+    return tuple(sorted({i for _, ins in needs for i in ins})), needs
+
+
+_NEEDED, _NEEDS = _needs_indices()
+# the first once more: itemgetter returns a tuple only for two or more (a repeat changes no NaN test)
+_needed_values = operator.itemgetter(*_NEEDED, _NEEDED[0])
 
 
 def format_rows(rows: Sequence[Row]) -> str:
     """CSV text of ``rows``: an estimate whose inputs are missing (OUTPUT_NEEDS) and every
     NaN become empty fields."""
     lines = []
-    for t_s, outs, applied, mode, valid, extras, request, ins in rows:
-        for o, needed in _NEEDS:
-            for i in needed:
-                if ins[i] != ins[i]:
-                    outs = outs[:o] + (NAN,) + outs[o + 1:]
-                    break
-        lines.append(ROW_FORMAT % (t_s, *outs, applied, mode, valid, *extras, request, *ins))
+    append = lines.append
+    for row in rows:
+        # NaN if a needed input is NaN (or if +inf meets -inf: the check then finds nothing)
+        total = sum(_needed_values(row))
+        if total != total:
+            cells = list(row)
+            for o, needed in _NEEDS:
+                if any(row[i] != row[i] for i in needed):
+                    cells[o] = NAN
+            row = tuple(cells)
+        append(ROW_FORMAT % row)
     return "".join(lines).replace("nan", "")
 
 
@@ -333,7 +360,8 @@ class Replayer:
                  tap: AppliedPressureTap | None = None, csv: CsvSink | None = None,
                  tick_origin_s: float | None = None, max_gap_s: float = DEFAULT_MAX_GAP_S,
                  on_tick: Callable[[float, TickInputs, TickOutputs], None] | None = None) -> None:
-        self.pipeline = Pipeline(plan, cfg.validity, cfg.control, cfg.loop.period_s, learned)
+        self.pipeline = Pipeline(tap.extend(plan) if tap is not None else plan, cfg.validity, cfg.control,
+                                 cfg.loop.period_s, learned)
         self.dt_s = cfg.loop.period_s
         self.dt_us = round(cfg.loop.period_s * US_PER_S)
         self.gap_us = round(max_gap_s * US_PER_S)
@@ -345,8 +373,6 @@ class Replayer:
         self._next_us = _PENDING     # the first frame waits for the second one (timestamp check)
         self._saved_next_us = 0
         self._pending: tuple[int, float, int, bytes] | None = None
-        self._deferred: list[tuple[int, bytes]] = []
-        self._tap_seen = False
         self._last_us = 0
         self._seen_frame = False
         self.ticks = 0
@@ -365,16 +391,12 @@ class Replayer:
         start = self.pipeline.learned_state()
         self.start_engagements, self.start_periods = start.engagements, start.n_periods
         self.learned_start = start
-        self._input_get = operator.attrgetter(*(a for _, a, _ in INPUT_COLUMNS))
-        self._output_get = operator.attrgetter(*(a for _, a, _ in OUTPUT_COLUMNS))
-        self._extra_get = operator.attrgetter(*(a for _, a, _ in EXTRA_OUTPUT_COLUMNS))
 
     # ---------------------------------------------------------------- frames
 
     def feed(self, frames: Iterable[logio.Frame]) -> None:
         """Take frames in file order; run the ticks their times pass."""
         update = self.pipeline.parser.update   # what Pipeline.update forwards to, one call less per frame
-        tap_key = self.tap.key if self.tap is not None else -1
         origin = self.origin_s
         next_us = self._next_us
         late_us = next_us - self.dt_us
@@ -383,7 +405,7 @@ class Replayer:
             if origin is None:
                 origin = self.origin_s = t_s
             t_us = round((t_s - origin) * US_PER_S)
-            if t_us > next_us:
+            if t_us >= next_us:
                 # ticks are due, or a timestamp needs a closer look (rare: once per tick)
                 self._next_us = next_us
                 t_us = self._advance(t_us, t_s, key, data)
@@ -393,10 +415,7 @@ class Replayer:
                     continue
             elif t_us < late_us:
                 self._late(t_us, next_us)
-            if key == tap_key:
-                self._tap_frame(t_us, data, next_us)
-            else:
-                update(t_us / US_PER_S, key, data)
+            update(t_us / US_PER_S, key, data)
             if t_us > last_us:
                 last_us = t_us
         self._next_us = next_us
@@ -433,6 +452,7 @@ class Replayer:
             else:
                 self._gap(self._next_us, p_us)
                 self._next_us = self._ceil_tick(p_us)
+            self._run_ticks(p_us)               # a tick at the held frame's instant comes first
             self._use(p_us, p_key, p_data)
             return t_us
         self.n_bad_timestamps += 1
@@ -450,10 +470,7 @@ class Replayer:
 
     def _use(self, t_us: int, key: int, data: bytes) -> None:
         self._last_us = max(self._last_us, t_us)
-        if self.tap is not None and key == self.tap.key:
-            self._tap_frame(t_us, data, self._next_us)
-        else:
-            self.pipeline.update(t_us / US_PER_S, key, data)
+        self.pipeline.update(t_us / US_PER_S, key, data)
 
     def _ceil_tick(self, t_us: int) -> int:
         """The first tick at or after ``t_us``."""
@@ -468,35 +485,23 @@ class Replayer:
         self.late_frames += 1
         self.max_late_s = max(self.max_late_s, (next_us - self.dt_us - t_us) / US_PER_S)
 
-    def _tap_frame(self, t_us: int, data: bytes, next_us: int) -> None:
-        self._tap_seen = True
-        # a command stamped at a tick's instant acts after that tick (module docstring)
-        if t_us == next_us:
-            self._deferred.append((t_us, data))
-        else:
-            self.tap.parser.update(t_us / US_PER_S, self.tap.key, data)
 
     # ---------------------------------------------------------------- ticks
 
     def _run_ticks(self, until_us: int) -> None:
-        """Every tick strictly before ``until_us``."""
+        """Every tick at or before ``until_us`` (a frame at a tick's instant comes after it)."""
         next_us = self._next_us
         dt_us = self.dt_us
-        while next_us < until_us:
+        while next_us <= until_us:
             self._tick(next_us)
             next_us += dt_us
         self._next_us = next_us
 
     def _tick(self, t_us: int) -> None:
         t_s = t_us / US_PER_S
-        # before the log's first applied-pressure frame the tap's answer is NaN (never received)
-        applied = self.tap.value(t_s) if self._tap_seen else NAN
-        out = self.pipeline.step(t_s, applied)
-        if self._deferred:
-            for f_us, data in self._deferred:
-                self.tap.parser.update(f_us / US_PER_S, self.tap.key, data)
-            self._deferred.clear()
+        out = self.pipeline.step(t_s)
         inp = self.pipeline.inputs
+        applied = inp.applied_target_pressure_bar   # NaN: none in the log (yet), clutchd's own acts
         if inp.measurements_valid is not self._measurements_valid:
             self._measurements_valid = inp.measurements_valid
             self.measurements.update(inp.measurements_valid, t_s)
@@ -504,9 +509,7 @@ class Replayer:
             self._request_valid = inp.request_valid
             self.request.update(inp.request_valid, t_s)
         if self._csv is not None:
-            self._csv.add((t_s, self._output_get(out), applied if applied == applied else out.target_pressure_bar,
-                           out.ctrl_mode, inp.measurements_valid, self._extra_get(out), inp.request_valid,
-                           self._input_get(inp)))
+            self._csv.add(_row(t_s, out, inp, applied if applied == applied else out.target_pressure_bar))
         if self.first_tick_s is None:
             self.first_tick_s = t_s
         self.last_tick_s = t_s
@@ -531,7 +534,7 @@ class Replayer:
                                                f"{(p_us - self._next_us) / US_PER_S:.6g} s after the "
                                                f"others: timestamp dropped as corrupt")
         if not interrupted and self._seen_frame and self._next_us != _PENDING:
-            self._run_ticks(self._last_us + 1)
+            self._run_ticks(self._last_us)
         end_s = self.last_tick_s
         self.measurements.finish(end_s)
         self.request.finish(end_s)
@@ -542,11 +545,15 @@ class Replayer:
         """Engagements, periods, learned values, counters, spans, timeline problems."""
         learned = self.pipeline.learned_state()
         parser = self.pipeline.parser
-        counters = {k: v for k, v in parser.counters().items() if v and not k.endswith(".received")}
-        received = {k[: -len(".received")]: v for k, v in parser.counters().items() if k.endswith(".received")}
-        if self.tap is not None:
-            counters.update({f"applied:{k}": v for k, v in self.tap.parser.counters().items()
-                             if v and not k.endswith(".received") and k != "unknown_id"})
+        all_counters = parser.counters()
+        # the applied-pressure frame's own counters apart, as "applied:<FRAME>.<counter>"
+        tap_prefix = f"{self.tap.name}." if self.tap is not None else None
+        applied = {k: v for k, v in all_counters.items() if tap_prefix is not None and k.startswith(tap_prefix)}
+        counters = {k: v for k, v in all_counters.items()
+                    if v and not k.endswith(".received") and k not in applied}
+        received = {k[: -len(".received")]: v for k, v in all_counters.items()
+                    if k.endswith(".received") and k not in applied}
+        counters.update({f"applied:{k}": v for k, v in applied.items() if v and not k.endswith(".received")})
         duration_s = (self.last_tick_s - self.first_tick_s) if self.first_tick_s is not None else 0.0
         return {
             "ticks": self.ticks,
@@ -558,7 +565,7 @@ class Replayer:
             "learned_start": self.learned_start.to_dict(),
             "learned_final": learned.to_dict(),
             "frames_received": received,
-            "applied_pressure_frames": self.tap.received() if self.tap is not None else 0,
+            "applied_pressure_frames": applied.get(f"{self.tap.name}.received", 0) if self.tap is not None else 0,
             "counters": counters,
             "gate": {k: v for k, v in self.pipeline.gate.counters.items() if v},
             "invalid_spans": {"measurements": self.measurements.to_dict(),

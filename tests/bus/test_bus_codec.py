@@ -168,3 +168,39 @@ def test_load_database_raises_on_unreadable(tmp_path):
     bad.write_text("BO_ this is not a DBC\n")
     with pytest.raises(cantools.database.UnsupportedDatabaseFormatError):
         load_database([str(bad)], strict=True)
+
+
+# Whole-byte Intel fields of every struct width, signed and unsigned, sub-byte fields sharing
+# a byte, a signed byte next to them, a 64-bit field, a field across a byte border, and a
+# 7-byte frame: the generated decoder takes some from struct.unpack and some from the integer.
+STRUCT_LAYOUTS_DBC = """\
+VERSION ""
+BS_:
+BU_: PT GW
+BO_ 10 WIDTHS: 8 PT
+ SG_ S32 : 0|32@1- (0.001,5) [0|0] "" GW
+ SG_ U16 : 32|16@1+ (1,0) [0|0] "" GW
+ SG_ S8 : 48|8@1- (1,0) [0|0] "" GW
+ SG_ Low3 : 56|3@1+ (1,0) [0|0] "" GW
+ SG_ Mid2 : 59|2@1- (3,-1) [0|0] "" GW
+ SG_ Top3 : 61|3@1+ (1,0) [0|0] "" GW
+BO_ 11 WIDE: 8 PT
+ SG_ U64 : 0|64@1+ (1,0) [0|0] "" GW
+BO_ 12 ACROSS: 7 PT
+ SG_ U32 : 16|32@1+ (0.5,0) [0|0] "" GW
+ SG_ Across : 4|8@1- (1,0) [0|0] "" GW
+ SG_ Last : 48|8@1+ (1,0) [0|0] "" GW
+"""
+STRUCT_LAYOUT_MESSAGES = _comparable(cantools.database.load_string(STRUCT_LAYOUTS_DBC, database_format="dbc"))
+
+
+def test_struct_layouts_cover_every_width():
+    assert [m.name for m in STRUCT_LAYOUT_MESSAGES] == ["WIDTHS", "WIDE", "ACROSS"]
+
+
+@SETTINGS
+@given(st.data())
+def test_decode_equals_cantools_on_struct_extracted_fields(data):
+    message = data.draw(st.sampled_from(STRUCT_LAYOUT_MESSAGES))
+    _check_decode(message, data.draw(st.binary(min_size=message.length, max_size=message.length)))
+    _check_encode(message, data)

@@ -257,3 +257,102 @@ def test_custom_timeout_overrides_the_cycle_time(ecu, can_kwargs, ecu_bus):
         assert math.isfinite(inp.eng_speed_rad_s) and math.isnan(inp.mot_speed_rad_s)
     finally:
         node.bus.shutdown()
+
+
+# ------------------------------------------------------------ sampling at the tick
+
+ESC_PHASE_S = 0.0041          # ESC_1's task phase in the virtual vehicle (sim/sensors.py)
+RAMP_RPM_S = 400.0            # wheel speed ramp (13 m/s^2 at r_w = 0.317 m: beyond any braking)
+WHEEL_LSB_RPM = 0.05          # ESC_1.WheelSpeed resolution (bus.md)
+TIS_LSB_RPM = 0.25            # TCU_1.TransInSpeed resolution
+
+
+def _extrapolating(can_kwargs, db_files=(CLUTCHD_DBC,), **inputs) -> Clutchd:
+    db, _ = load_database([str(f) for f in db_files])
+    mapping = MappingConfig(inputs=dataclasses.replace(InputsMapping(), **inputs))
+    return Clutchd(can_kwargs, compile_plan(db, mapping))
+
+
+def _wheel_ramp(t_s: float) -> float:
+    return 300.0 + RAMP_RPM_S * t_s
+
+
+def test_continuous_speed_received_at_a_phase_is_sampled_at_the_tick(ecu, can_kwargs, ecu_bus):
+    """A ramp on ESC_1 (extrapolated) and the same ramp on TCU_1 (latest value), 5.9 ms old."""
+    node = _extrapolating(can_kwargs, wheel_speed=InputMap("ESC_1.WheelSpeed", unit="rpm", extrapolate=True),
+                          trans_in_speed=InputMap("TCU_1.TransInSpeed", unit="rpm", extrapolate=False))
+    try:
+        worst_aligned = worst_latest = 0.0
+        for k in range(20):
+            t_frame = k * PERIOD_S + ESC_PHASE_S
+            ecu_bus.send(ecu.message("ESC_1", {"WheelSpeed": _wheel_ramp(t_frame)}, t_s=t_frame))
+            ecu_bus.send(ecu.message("TCU_1", {"TransInSpeed": _wheel_ramp(t_frame), "GearActual": 2,
+                                               "ShiftActive": 0}, t_s=t_frame))
+            t_tick = (k + 1) * PERIOD_S
+            inp = node.tick(t_tick)
+            if k >= 1:   # a slope needs two frames
+                worst_aligned = max(worst_aligned, abs(inp.wheel_speed_rad_s / RPM - _wheel_ramp(t_tick)))
+                worst_latest = max(worst_latest, abs(inp.trans_in_speed_rad_s / RPM - _wheel_ramp(t_tick)))
+        lag_rpm = RAMP_RPM_S * (PERIOD_S - ESC_PHASE_S)
+        # quantization: +-LSB/2 on each frame, extrapolated 0.59 periods: at most 1.1 LSB
+        assert worst_aligned <= 1.2 * WHEEL_LSB_RPM
+        assert worst_latest == pytest.approx(lag_rpm, abs=TIS_LSB_RPM)     # 2.36 rpm behind
+    finally:
+        node.bus.shutdown()
+
+
+def test_extrapolation_stops_at_its_horizon_and_stale_is_still_nan(ecu, can_kwargs, ecu_bus):
+    node = _extrapolating(can_kwargs, wheel_speed=InputMap("ESC_1.WheelSpeed", unit="rpm",
+                                                           extrapolate=True))
+    try:
+        for k in range(3):
+            send_cycle(ecu, ecu_bus, k * PERIOD_S, dict(GOOD, ESC_1={"WheelSpeed": _wheel_ramp(k * PERIOD_S)}))
+            node.tick(k * PERIOD_S)
+        last = 2 * PERIOD_S
+        horizon_s = MappingConfig().extrapolate_max_periods * PERIOD_S
+        inp = node.tick(last + 0.5 * horizon_s)
+        assert inp.wheel_speed_rad_s / RPM == pytest.approx(_wheel_ramp(last + 0.5 * horizon_s), abs=0.01)
+        for late_s in (horizon_s, 3 * horizon_s):     # held at the horizon: no runaway ramp
+            inp = node.tick(last + late_s)
+            assert inp.wheel_speed_rad_s / RPM == pytest.approx(_wheel_ramp(last + horizon_s), abs=0.01)
+        timeout_s = ValidityParams().timeout_periods * PERIOD_S
+        inp = node.tick(last + timeout_s + 1e-3)
+        assert math.isnan(inp.wheel_speed_rad_s) and math.isnan(inp.eng_speed_rad_s)
+        assert not inp.measurements_valid
+        # a frame after the silence has no slope (its predecessor is a timeout old): held
+        t_back = last + timeout_s + 0.05
+        send_cycle(ecu, ecu_bus, t_back, dict(GOOD, ESC_1={"WheelSpeed": 500.0}))
+        inp = node.tick(t_back + 0.5 * PERIOD_S)
+        assert inp.wheel_speed_rad_s / RPM == pytest.approx(500.0)
+    finally:
+        node.bus.shutdown()
+
+
+def test_extrapolated_nan_stays_nan_and_a_value_after_it_is_held(can_kwargs, ecu_bus):
+    node = _extrapolating(can_kwargs, (CLUTCHD_DBC, REPO / "tests/bus/data/field_like.dbc"),
+                          wheel_speed=InputMap("FLOATS.F32Le", extrapolate=True))
+    try:
+        def floats(value: float, t_s: float) -> None:
+            ecu_bus.send(can.Message(timestamp=t_s, arbitration_id=2, is_extended_id=False,
+                                     data=struct.pack("<f", value) + bytes(4)))
+
+        floats(10.0, 0.000)
+        assert node.tick(0.005).wheel_speed_rad_s == 10.0                  # one frame: no slope
+        floats(10.5, 0.010)
+        assert node.tick(0.015).wheel_speed_rad_s == pytest.approx(10.75)
+        floats(math.nan, 0.020)
+        assert math.isnan(node.tick(0.025).wheel_speed_rad_s)
+        floats(11.5, 0.030)
+        assert node.tick(0.035).wheel_speed_rad_s == pytest.approx(11.5)   # no slope across a NaN
+        floats(12.0, 0.040)
+        assert node.tick(0.045).wheel_speed_rad_s == pytest.approx(12.25)
+    finally:
+        node.bus.shutdown()
+
+
+def test_one_signal_cannot_be_both_continuous_and_latest(db):
+    from clutchd.bus.dbcmap import MappingError
+    mapping = MappingConfig(inputs=dataclasses.replace(
+        InputsMapping(), trans_in_speed=InputMap("MCU_1.MotSpeed", unit="rpm", extrapolate=False)))
+    with pytest.raises(MappingError, match=r"^mapping.inputs.trans_in_speed.extrapolate: MCU_1.MotSpeed"):
+        compile_plan(db, mapping)

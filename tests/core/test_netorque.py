@@ -22,6 +22,7 @@ torque constant to learn is l = 1/c.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -184,10 +185,13 @@ def simulate(c: float, n_cycles: int = N_CYCLES) -> dict[str, np.ndarray]:
 
 
 def measure(true: dict[str, np.ndarray], noise_rad_s: float = 0.0, wheel_noise_rad_s: float = 0.0,
-            wheel_bias_rad_s: float = 0.0, seed: int = 0) -> dict[str, list[float]]:
-    """Bus view of the truth: noise, wheel speed bias, bus.md resolutions."""
+            wheel_bias_rad_s: float = 0.0, seed: int = 0,
+            trans_in_noise_rad_s: float | None = None) -> dict[str, list[float]]:
+    """Bus view of the truth: noise (the transmission input sensor's own, if given), wheel
+    speed bias, bus.md resolutions."""
     rng = np.random.default_rng(seed)
     n = len(true["t"])
+    w_t_noise = noise_rad_s if trans_in_noise_rad_s is None else trans_in_noise_rad_s
 
     def quant(x: np.ndarray, lsb: float) -> list[float]:
         return (np.round(x / lsb) * lsb).tolist()
@@ -196,7 +200,7 @@ def measure(true: dict[str, np.ndarray], noise_rad_s: float = 0.0, wheel_noise_r
         "t": true["t"].tolist(),
         "w_e": quant(true["w_e"] + noise_rad_s * rng.standard_normal(n), 0.25 * RPM),
         "w_m": quant(true["w_m"] + noise_rad_s * rng.standard_normal(n), 0.5 * RPM),
-        "w_t": quant(true["w_m"] + noise_rad_s * rng.standard_normal(n), 0.25 * RPM),
+        "w_t": quant(true["w_m"] + w_t_noise * rng.standard_normal(n), 0.25 * RPM),
         "w_w": quant(true["w_w"] + wheel_bias_rad_s + wheel_noise_rad_s * rng.standard_normal(n),
                      0.05 * RPM),
         "T_m": quant(true["T_m"], 0.1),
@@ -329,6 +333,34 @@ def test_period1_holds_under_noise_and_shaft_drift_while_period2_drifts():
           f"period2 final |l_hat-1| = {dev2[-1]:.3f}")
 
 
+def test_a_noisy_transmission_input_sensor_is_outweighed_by_the_motor_resolver():
+    """w_t = w_m with the transmission clutch locked: N10 on their inverse-variance mean."""
+    # the Hall sensor twice as noisy as the resolver (sigma_t = 0.3, sigma_m = 0.15 rad/s, a
+    # rough road): the default k_m = 0.8 is their inverse-variance weight
+    sigma_t, sigma_m = 0.3, 0.15
+    assert PARAMS_P1.w_m_weight == pytest.approx(sigma_t ** 2 / (sigma_t ** 2 + sigma_m ** 2))
+    bus = measure(simulate(1.0), noise_rad_s=sigma_m, trans_in_noise_rad_s=sigma_t, seed=11)
+
+    def period_errors(w_m_weight: float) -> np.ndarray:
+        _, hist = run(replace(PARAMS_P1, w_m_weight=w_m_weight), bus)
+        return np.array([abs(r.dT_e_back_nm / r.dT_e_nom_nm) - 1.0 for r, _, _ in hist if r.accepted])
+
+    printed, fused, motor = period_errors(0.0), period_errors(PARAMS_P1.w_m_weight), period_errors(1.0)
+    rms = lambda e: float(np.sqrt(np.mean(e * e)))  # noqa: E731
+    print(f"\nper-period |l_k - l| rms: w_t alone {rms(printed):.3f}, "
+          f"k_m = {PARAMS_P1.w_m_weight} {rms(fused):.3f}, w_m alone {rms(motor):.3f}")
+    assert printed.size == fused.size == motor.size == 20
+    # the shaft-angle random walk of sigma_t: several % of each change; the mean's noise is
+    # sqrt(0.2^2 sigma_t^2 + 0.8^2 sigma_m^2) = 0.45 sigma_t
+    assert rms(printed) > 0.05
+    assert rms(fused) < 0.6 * rms(printed)
+    # k_m = 1 reads w_m only: w_t may then carry anything finite, in range and without jumps
+    wild = dict(bus, w_t=[w + 10.0 * math.sin(k) for k, w in enumerate(bus["w_t"])])
+    _, h_clean = run(replace(PARAMS_P1, w_m_weight=1.0), bus)
+    _, h_wild = run(replace(PARAMS_P1, w_m_weight=1.0), wild)
+    assert [r for r, _, _ in h_clean] == [r for r, _, _ in h_wild]
+
+
 def test_both_periods_together_feed_one_torque_constant():
     params = NetTorqueParams(period="both", L1_mm=0.5, L2_mm=6.0)
     est, history = run(params, measure(simulate(0.7)))
@@ -396,6 +428,64 @@ def test_bad_data_inside_a_period_never_moves_l_hat():
     # the same windows, clean, do move l_hat: the faults were what stopped them
     assert clean.n_periods == n_clean + len(FAULTS)
     assert clean.l_hat != l_before
+
+
+def _scale_nominal(factor: float):
+    return lambda inp: setattr(inp, "eng_torque_nom_nm", factor * inp.eng_torque_nom_nm)
+
+
+def _around(windows, first: int, last: int, fault) -> dict:
+    """``fault`` on every tick from 0.5 s before period ``first`` to 0.5 s after ``last``."""
+    k0 = int(round((windows[first][0] - 0.5) / DT_S))
+    k1 = int(round((windows[last][1] + 0.5) / DT_S))
+    return {k: fault for k in range(k0, k1)}
+
+
+WHEEL_OFFSET_RAD_S = 0.06   # a wheel speed sensor offset (0.1 %): finite, in range, no jump
+
+
+def test_a_period_far_from_the_running_average_is_discarded_as_an_outlier():
+    """A wheel speed offset over one disengagement: the shaft integral (N10) gains
+    k_o * offset * duration, l_k about 2 l, inside the ratio gate but beyond outlier_rel."""
+    bus = measure(simulate(1.0))
+    clean, clean_hist = run(PARAMS_P1, bus)
+    windows = [(r.t_start_s, r.t_end_s) for r, _, _ in clean_hist]
+    n = PARAMS_P1.outlier_min_periods + 1
+    assert clean_hist[n][0].accepted and clean_hist[n][0].dT_e_nom_nm < 0.0
+    fault = _add("wheel_speed_rad_s", WHEEL_OFFSET_RAD_S)
+    est, hist = run(PARAMS_P1, bus, _around(windows, n, n, fault))
+    r, lh, la = hist[n]
+    l_k = abs(r.dT_e_back_nm / r.dT_e_nom_nm)
+    assert (1.0 + PARAMS_P1.outlier_rel) * la < l_k < PARAMS_P1.l_max * PARAMS_P1.ratio_gate
+    assert r.reason == "outlier" and not r.accepted
+    assert (lh, la) == hist[n - 1][1:]                        # bit for bit
+    assert est.n_discarded["outlier"] == 1 and est.n_periods == len(windows) - 1
+    # before the average is established the gate is open: the same fault is learned from
+    k = n - 8
+    early, early_hist = run(PARAMS_P1, bus, _around(windows, k, k, fault))
+    assert early_hist[k][0].accepted and early.n_discarded["outlier"] == 0
+
+
+def test_the_outlier_gate_cannot_lock_out_a_changed_torque_constant():
+    """The ECU's scale changes for good (l 1 -> 1.67, beyond a gate of 0.5): after
+    outlier_max_in_row outliers the estimator learns again; with an endless run allowed it
+    never would."""
+    params = replace(PARAMS_P1, outlier_rel=0.5)
+    bus = measure(simulate(1.0))
+    _, clean_hist = run(params, bus)
+    windows = [(r.t_start_s, r.t_end_s) for r, _, _ in clean_hist]
+    n0 = params.outlier_min_periods
+    faults = _around(windows, n0, len(windows) - 1, _scale_nominal(0.6))
+    est, hist = run(params, bus, faults)
+    reasons = [r.reason for r, _, _ in hist[n0:]]
+    n_out = params.outlier_max_in_row
+    assert reasons[:n_out] == ["outlier"] * n_out
+    assert reasons[n_out:] == ["accepted"] * (len(windows) - n0 - n_out)
+    assert hist[-1][2] > hist[n0 + n_out - 1][2] + 0.05      # l_avg moves towards 1/0.6
+    assert abs(est.l_hat - 1.0 / 0.6) < abs(hist[n0 - 1][1] - 1.0 / 0.6) / 2
+    locked, _ = run(replace(params, outlier_max_in_row=100000), bus, faults)
+    assert locked.n_discarded["outlier"] == len(windows) - n0
+    assert locked.l_avg == hist[n0 - 1][2]
 
 
 def _steady_inputs(gear: int = 3, T_e_nom: float = 50.0, d_a: float = 0.0) -> TickInputs:

@@ -90,14 +90,18 @@ def drives():
     return out
 
 
+# Not met for c = 1.0 on this scenario's seed: l ends at 1.056. The ECUs' phase skew is gone
+# (frames keep their reception time, the speeds are extrapolated to the tick); what is left is
+# the speed sensors' noise integrated over 22 periods: over 20 seeds (offline, the simulator's
+# frame timing) l lands within 0.05 of 1/c with probability about 0.3 (c = 0.7), 0.6 (1.0)
+# and 0.95 (1.5). c = 0.7 and 1.5 pass on this seed (+0.042, +0.023): deterministic, but a
+# change anywhere on the signal path re-draws them.
 NET_TORQUE_XFAIL = pytest.mark.xfail(
-    strict=True, reason="not met yet: TCU_1 and ESC_1 are sampled at sliding phases, and the "
-                        "+-10 ms skew between w_t and w_w in a braking hand-back puts up to 155 Nm "
-                        "into the shaft-twist integral (N10); needs timestamp alignment; see issue 4")
+    strict=True, reason="not met: l = 1.056 for c = 1.0 (bound 0.05): speed-sensor noise "
+                        "integrated over 22 periods (N10), see issue 4")
 
 
-@NET_TORQUE_XFAIL
-@pytest.mark.parametrize("c", [0.7, 1.0, 1.5])
+@pytest.mark.parametrize("c", [0.7, pytest.param(1.0, marks=NET_TORQUE_XFAIL), 1.5])
 def test_drive_torque_constant_converges_to_one_over_c(drives, c):
     a = drives[c]
     assert metrics.engagements(a) >= 20
@@ -105,7 +109,6 @@ def test_drive_torque_constant_converges_to_one_over_c(drives, c):
     assert abs(a.l_hat[-1] - 1.0 / c) <= L_TOL
 
 
-@NET_TORQUE_XFAIL
 def test_drive_compensation_fixes_the_observer(drives):
     """With c = 0.7 the estimate, once l_hat has converged, is as good as with a correct ECU."""
     a07, a10 = drives[0.7], drives[1.0]

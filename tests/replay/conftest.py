@@ -55,7 +55,7 @@ mapping:
   allow_unmapped: true
   wheel_radius_m: 0.362
   inputs:
-    eng_speed: {{signal: ENGINE_RPM.RPM, unit: rpm, required: true}}
+    eng_speed: {{signal: ENGINE_RPM.RPM, unit: rpm, required: true, extrapolate: false}}
     eng_torque_nom: {{signal: GAS_PEDAL.ETQREAL, unit: Nm, required: true}}
     wheel_speed: {{signal: "", signals: [WHEEL_SPEEDS.WHEEL_SPEED_FL, WHEEL_SPEEDS.WHEEL_SPEED_FR], unit: km/h}}
     gear: {{signal: GEAR_PACKET.GEAR}}

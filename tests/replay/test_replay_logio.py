@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import gzip
+import random
 
 import pytest
 
 from replay_helpers import RAV4_LOG, convert
+from clutchd import logio
 from clutchd.bus.codec import EXTENDED_FLAG
 from clutchd.logio import MAX_LINE_BYTES, channel_matcher, iter_frames, sniff
 
@@ -185,3 +187,48 @@ def test_the_prefetching_reader_gives_the_same_batches_and_report(two_channel_lo
     next(batches)
     batches.close()
     assert multiprocessing.active_children() == []
+
+
+def _read_with(monkeypatch, path, wanted, channel, whole_chunks: bool):
+    """iter_frames with small chunks, the whole-chunk path on or off; (frames, report, chunks it read)."""
+    read = []
+    original = logio._chunk_records
+
+    def chunk_records(*args):
+        result = original(*args) if whole_chunks else None
+        read.append(result is not None)
+        return result
+
+    monkeypatch.setattr(logio, "CHUNK_BYTES", 2048)
+    monkeypatch.setattr(logio, "_chunk_records", chunk_records)
+    frames, report = iter_frames(path, wanted, channel)
+    monkeypatch.undo()
+    return frames, report, sum(read)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_whole_chunk_reading_equals_line_by_line_reading(tmp_path, monkeypatch, two_channel_log, seed):
+    """Clean chunks are split at once, the others line by line: the same frames, counts,
+    problems (with their lines) and unknown IDs (with their first line) as line by line only,
+    on a log with odd records, R/T suffixes, blank and bad lines, byte flips and no final newline."""
+    rng = random.Random(seed)
+    lines = two_channel_log.read_bytes().splitlines(keepends=True)[:1500]
+    for i in range(0, len(lines), 97):        # runs of lines with a direction suffix
+        for j in range(i, min(i + 30, len(lines))):
+            lines[j] = lines[j][:-1] + rng.choice([b" R\n", b" T\n"])
+    odd = ODD_RECORDS.splitlines(keepends=True) + [b"\n", b"garbage\n", b"(1.0) can0 100#0|1\n",
+                                                   b"(1.0) can0 100#00 R R\n", b"   \n",
+                                                   b"(1.0) can0 100#00 Z (2.0) can0 110#11\n"]   # glued
+    for _ in range(25):
+        lines.insert(rng.randrange(len(lines)), rng.choice(odd))
+    data = bytearray(b"".join(lines))
+    for _ in range(seed * 5):                  # byte flips
+        data[rng.randrange(len(data))] = rng.randrange(256)
+    path = tmp_path / "mixed.log"
+    path.write_bytes(bytes(data).rstrip(b"\n"))
+    wanted, channel = rng.choice([(None, None), (CLUTCHD_KEYS, "can0"), ({0x100, 0x150}, "can1")])
+    fast, fast_report, whole = _read_with(monkeypatch, path, wanted, channel, whole_chunks=True)
+    slow, slow_report, _ = _read_with(monkeypatch, path, wanted, channel, whole_chunks=False)
+    assert whole > 0                            # some chunks were clean
+    assert fast == slow and len(fast) > 100
+    assert fast_report == slow_report

@@ -56,7 +56,7 @@ def test_engine_speed_is_cantools_decode_sampled_at_the_ticks(replayed):
     compared = 0
     for row in rows:
         tick_us = round(float(row["t"]) * 1e6)
-        i = bisect.bisect_right(times_us, tick_us) - 1    # the latest frame at or before the tick
+        i = bisect.bisect_left(times_us, tick_us) - 1     # the latest frame before the tick
         if i < 0 or tick_us - times_us[i] > ENGINE_RPM_TIMEOUT_US:
             assert row["eng_speed"] == ""
             continue

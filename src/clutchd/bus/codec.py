@@ -3,9 +3,13 @@
 cantools builds a bitstruct codec per message (``Message.refresh()``) and its
 ``decode`` returns a dict keyed by name; clutchd decodes every received frame
 and only needs a few signals in a fixed order, so ``FrameCodec`` compiles the
-chosen signals into plain tuples (byte order, shift, mask, sign bit, scale, offset) at start-up
-and the per-frame path is ``int.from_bytes`` plus shifts and masks. The result
-equals cantools' own ``decode(..., decode_choices=False)`` and ``encode(...)``
+chosen signals at start-up into one small Python function per message
+(``_compile_decoder``): the signals on whole bytes come out of one
+``struct.unpack``, the others out of the payload read as an integer (a shift, a
+mask, the sign extension), each scaled with its constants written into the
+function; no loop, no table of fields to interpret (3-5x faster than that;
+``benchmarks/bench_replay.py`` decodes every frame of a one-hour log). The
+result equals cantools' own ``decode(..., decode_choices=False)`` and ``encode(...)``
 (``tests/bus/test_bus_codec.py`` checks it with random payloads on clutchd's DBC
 and on the field DBCs).
 
@@ -27,7 +31,8 @@ from __future__ import annotations
 import math
 import struct
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import cantools
 from cantools.database.can import Database, Message, Signal
@@ -146,15 +151,139 @@ class BitField:
         return placed
 
 
+class _Field(NamedTuple):
+    """One signal as ``_compile_decoder`` needs it."""
+
+    bits: BitField
+    half: int            # 2**(length-1) for a signed integer, else 0
+    scale: Any           # cantools' conversion: int or float
+    offset: Any
+    float_bits: int      # 32 / 64 for an IEEE float signal, else 0
+
+
+def _literal(value: Any, name: str, namespace: dict[str, Any]) -> str:
+    """Source text of a constant: ints and finite floats as literals (``repr`` round-trips
+    exactly), anything else through the function's namespace."""
+    if type(value) is int or (type(value) is float and math.isfinite(value)):
+        return repr(value)
+    namespace[name] = value
+    return name
+
+
+_WHOLE_CODES = {8: "B", 16: "H", 32: "I", 64: "Q"}      # struct codes of byte-aligned Intel integers
+
+
+def _struct_layout(fields: Sequence[_Field], nbytes: int) -> tuple[str, list[str], dict[int, str]]:
+    """Which fields ``struct`` can extract: (format, its variables, field index -> expression).
+
+    An Intel integer field on whole bytes of 1/2/4/8 bytes is one struct code of its
+    own (signed codes sign-extend as ``(raw ^ half) - half`` does); one that lies in a
+    single byte is cut out of that byte (``B``, shared by every such field). The
+    other fields (Motorola, floats, fields across byte borders, overlaps) are
+    left to the payload integer.
+    """
+    codes: dict[int, tuple[str, int]] = {}     # first byte -> (struct code, bytes)
+    claimed: dict[int, str] = {}               # byte -> code covering it
+    expressions: dict[int, str] = {}
+    for i, f in enumerate(fields):
+        bits = f.bits
+        if bits.big_endian or f.float_bits:
+            continue
+        first, last = bits.shift // 8, (bits.shift + bits.length - 1) // 8
+        if bits.shift % 8 == 0 and bits.length in _WHOLE_CODES:
+            code = _WHOLE_CODES[bits.length].lower() if f.half else _WHOLE_CODES[bits.length]
+            if any(b in claimed for b in range(first, last + 1)):
+                continue
+            codes[first] = (code, last - first + 1)
+            claimed.update((b, code) for b in range(first, last + 1))
+            expressions[i] = f"b{first}"
+        elif first == last:
+            if claimed.get(first, "B") != "B":
+                continue
+            if first not in codes:
+                codes[first] = ("B", 1)
+                claimed[first] = "B"
+            within = bits.shift % 8
+            raw = f"(b{first} >> {within})" if within else f"b{first}"
+            if within + bits.length < 8:
+                raw = f"({raw} & {bits.mask})"
+            expressions[i] = f"(({raw} ^ {f.half}) - {f.half})" if f.half else raw
+    fmt, variables, byte = "<", [], 0
+    while byte < nbytes:
+        if byte in codes:
+            code, size = codes[byte]
+            fmt += code
+            variables.append(f"b{byte}")
+            byte += size
+        else:
+            fmt += "x"
+            byte += 1
+    return fmt, variables, expressions
+
+
+def _compile_decoder(message_name: str, fields: Sequence[_Field], nbytes: int) -> Callable[[bytes], list[float]]:
+    """A function ``decode(data) -> [physical, ...]`` for ``fields``, generated once.
+
+    Per signal it computes exactly what cantools' ``raw_to_scaled`` does,
+
+        raw      = (x >> shift) & mask                  x: the payload as an integer
+        signed   = (raw ^ half) - half                  (half = 0: unsigned, left out)
+        physical = signed * scale + offset              (left out for scale 1, offset 0:
+                                                         an int stays the same int)
+
+    and for an IEEE float signal ``physical = float_of_bits(raw) * scale + offset``;
+    fields on whole bytes come out of one ``struct.unpack`` instead (``_struct_layout``,
+    the same integers). ``data`` must be ``nbytes`` long. The source contains only
+    integers, float literals and generated names (no name from the DBC), so ``exec``
+    compiles nothing but this arithmetic.
+    """
+    fmt, variables, by_struct = _struct_layout(fields, nbytes)
+    namespace: dict[str, Any] = {"from_bytes": int.from_bytes, "unpack": struct.Struct(fmt).unpack}
+    terms = []
+    for i, f in enumerate(fields):
+        x = "x_be" if f.bits.big_endian else "x"
+        raw = f"(({x} >> {f.bits.shift}) & {f.bits.mask})" if f.bits.shift else f"({x} & {f.bits.mask})"
+        if i in by_struct:
+            value = by_struct[i]
+        elif f.float_bits:
+            float_fmt, int_fmt = _FLOAT_FORMATS[f.float_bits]
+            namespace[f"float_of_{i}"] = struct.Struct(float_fmt).unpack
+            namespace[f"bits_of_{i}"] = struct.Struct(int_fmt).pack
+            value = f"float_of_{i}(bits_of_{i}({raw}))[0]"
+        elif f.half:
+            value = f"(({raw} ^ {f.half}) - {f.half})"
+        else:
+            value = raw
+        if f.float_bits or not (type(f.scale) is int and f.scale == 1 and type(f.offset) is int and f.offset == 0):
+            value = (f"{value} * {_literal(f.scale, f'scale_{i}', namespace)}"
+                     f" + {_literal(f.offset, f'offset_{i}', namespace)}")
+        terms.append(value)
+    lines = ["def decode(data):"]
+    if variables:
+        lines.append(f"    {', '.join(variables)}, = unpack(data)")
+    rest = [i for i in range(len(fields)) if i not in by_struct]
+    if any(not fields[i].bits.big_endian for i in rest):
+        lines.append("    x = from_bytes(data, 'little')")
+    if any(fields[i].bits.big_endian for i in rest):
+        lines.append("    x_be = from_bytes(data, 'big')")
+    lines.append(f"    return [{', '.join(terms)}]")
+    exec(compile("\n".join(lines) + "\n", f"<FrameCodec.decode of {message_name}>", "exec"), namespace)
+    decode = namespace["decode"]
+    decode.__qualname__ = f"FrameCodec.decode[{message_name}]"
+    return decode
+
+
 class FrameCodec:
     """Decode/encode chosen signals of one message, compiled once.
 
+    ``decode(data)``: the physical values in ``names`` order as a new list
+    (``data`` must be ``length`` bytes); a generated function, not a method.
     ``names`` fixes the order of ``decode``'s list and ``encode``'s argument
     (default: every signal of the message in DBC order). Choices (VAL_) are
     ignored: values are always numeric. Multiplexed signals are rejected.
     """
 
-    __slots__ = ("name", "key", "length", "names", "ranges", "_fields", "_floats", "_encode")
+    __slots__ = ("name", "key", "length", "names", "ranges", "decode", "_encode")
 
     def __init__(self, message: Message, names: Sequence[str] | None = None) -> None:
         if names is None:
@@ -176,42 +305,27 @@ class FrameCodec:
         self.names: tuple[str, ...] = tuple(names)
         self.ranges: tuple[tuple[float, float], ...] = tuple(physical_range(s) for s in signals)
         fields = []
-        floats = []
         encode = []
-        for i, signal in enumerate(signals):
+        for signal in signals:
             bits = BitField(signal, message.length)
             scale, offset = signal.conversion.scale, signal.conversion.offset
             if signal.conversion.is_float:
-                float_fmt, int_fmt = _FLOAT_FORMATS[signal.length]
-                # the float's bit pattern is the field; reinterpret it after extraction
-                fields.append((bits.big_endian, bits.shift, bits.mask, 0, 1, 0))
-                floats.append((i, struct.Struct(float_fmt), struct.Struct(int_fmt), scale, offset))
                 raw_lo, raw_hi = -math.inf, math.inf
             else:
                 raw_lo, raw_hi = raw_range(signal, dbc_range=False)
-                fields.append((bits.big_endian, bits.shift, bits.mask, -raw_lo, scale, offset))
+            half = 0 if signal.conversion.is_float else -raw_lo
+            fields.append(_Field(bits, half, scale, offset,
+                                 signal.length if signal.conversion.is_float else 0))
             encode.append((bits, scale, offset, signal.conversion.is_float, raw_lo, raw_hi,
                            f"{message.name}.{signal.name}"))
-        self._fields = tuple(fields)
-        self._floats = tuple(floats)
+        self.decode: Callable[[bytes], list[float]] = _compile_decoder(message.name, fields, message.length)
         self._encode = tuple(encode)
-
-    def decode(self, data: bytes) -> list[float]:
-        """Physical values in ``names`` order (``data`` must be ``length`` bytes)."""
-        x_le = int.from_bytes(data, "little")
-        x_be = int.from_bytes(data, "big")
-        # physical = (sign-extended raw) * scale + offset, as cantools' raw_to_scaled
-        values = [(((((x_be if big else x_le) >> shift) & mask) ^ half) - half) * scale + offset
-                  for big, shift, mask, half, scale, offset in self._fields]
-        for i, float_struct, int_struct, scale, offset in self._floats:
-            raw = float_struct.unpack(int_struct.pack(values[i]))[0]
-            values[i] = raw * scale + offset
-        return values
 
     def encode(self, values: Sequence[float]) -> bytes:
         """Payload for ``values`` in ``names`` order; unused bits are 0.
 
-        Raw = round((value - offset) / scale) as cantools does. A non-finite value
+        Raw = round((value - offset) / scale) as cantools does (for an integer scale and
+        offset, exactly where the division is, as cantools does too). A non-finite value
         or one whose raw value does not fit the field raises ``ValueError``: the
         caller (``OutputPacker``) clamps into the DBC range beforehand.
         """
@@ -222,7 +336,12 @@ class FrameCodec:
             if is_float:
                 raw = bits_of_float(bits.length, (value - offset) / scale, label)
             else:
-                raw = round((value - offset) / scale)
+                if type(scale) is int and type(offset) is int:
+                    # as cantools' LinearIntegerConversion: exact where the division is (raws beyond 2**53)
+                    quotient, remainder = divmod(value - offset, scale)
+                    raw = round(quotient if remainder == 0 else (value - offset) / scale)
+                else:
+                    raw = round((value - offset) / scale)
                 if not raw_lo <= raw <= raw_hi:
                     raise ValueError(f"{label}: {value!r} does not fit the signal (raw {raw})")
             x |= bits.bits_le(raw)

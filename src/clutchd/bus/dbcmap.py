@@ -15,6 +15,21 @@ Units: the bus value x in ``unit`` becomes the internal value ``factor*x + offse
 in the unit of the TickInputs/TickOutputs field (rad/s, Nm, bar, mm, degC, mA or
 dimensionless); a vehicle speed at the wheel (km/h, m/s, mph) becomes the wheel's
 angular speed w_w = v / r_w with ``wheel_radius_m`` = r_w (only for ``wheel_speed``).
+
+Continuous signals (``extrapolate``): every ECU samples on its own clock, so
+the latest frames of two speeds can be up to one period apart at a tick;
+method.md 5's shaft twist integral (N10) of ``w_t/(i_t i_f) - w_w`` turns that
+skew into a torque error (with the wheel decelerating at a, a skew dt between
+w_t and w_w integrates to k_o a dt over the period). The parser
+(``InputParser.snapshot``) moves such a signal to the tick instant by linear
+extrapolation from its last two frames, over at most ``extrapolate_max_periods``
+x GenMsgCycleTime (and never beyond the frame's timeout); a signal without a
+slope (first frame, or the one before missing) is held, and NaN stays NaN. It
+needs frames stamped with their reception time: the frame's own timestamp in a
+replay, the bus's stamp on the loop's clock live (``Clock.frame_time``). On by
+default for the four speeds: N10 needs the motor, transmission input and wheel
+speeds at one instant, and N11's engine inertia term the engine speed with them
+(on the drive cycle, c = 0.7: l 1.504 without it, 1.470 with it, truth 1.429).
 """
 
 from __future__ import annotations
@@ -118,6 +133,8 @@ class InputMap:
     combine: Literal["mean"] = param("mean", doc="how `signals` combine (NaN if any is missing)")
     unit: str = param("", doc='unit on the bus; "" = the DBC signal\'s unit')
     required: bool = param(False, doc="needed for measurements_valid / request_valid")
+    extrapolate: bool = param(False, doc="continuous signal: sampled at the tick by linear "
+                                         "extrapolation from its last two frames")
 
     def __post_init__(self) -> None:
         require(not (self.signal and self.signals), "give either signal or signals, not both")
@@ -127,14 +144,14 @@ class InputMap:
 class InputsMapping:
     """One InputMap per TickInputs signal (field names = the stems of TickInputs' fields)."""
 
-    eng_speed: InputMap = InputMap("EMS_1.EngSpeed", unit="rpm", required=True)
+    eng_speed: InputMap = InputMap("EMS_1.EngSpeed", unit="rpm", required=True, extrapolate=True)
     eng_torque_nom: InputMap = InputMap("EMS_1.EngTorqueNom", unit="Nm", required=True)
-    mot_speed: InputMap = InputMap("MCU_1.MotSpeed", unit="rpm", required=True)
+    mot_speed: InputMap = InputMap("MCU_1.MotSpeed", unit="rpm", required=True, extrapolate=True)
     mot_torque: InputMap = InputMap("MCU_1.MotTorque", unit="Nm")
-    trans_in_speed: InputMap = InputMap("TCU_1.TransInSpeed", unit="rpm")
+    trans_in_speed: InputMap = InputMap("TCU_1.TransInSpeed", unit="rpm", extrapolate=True)
     gear: InputMap = InputMap("TCU_1.GearActual")
     shift_active: InputMap = InputMap("TCU_1.ShiftActive")
-    wheel_speed: InputMap = InputMap("ESC_1.WheelSpeed", unit="rpm")
+    wheel_speed: InputMap = InputMap("ESC_1.WheelSpeed", unit="rpm", extrapolate=True)
     piston_pos: InputMap = InputMap("ECA_1.PistonPos", unit="mm")
     piston_press: InputMap = InputMap("ECA_1.PistonPress", unit="bar")
     oil_temp: InputMap = InputMap("ECA_1.OilTemp", unit="degC")
@@ -197,6 +214,10 @@ class MappingConfig:
     frames: dict[str, FrameConfig] = field(default_factory=_clutchd_frames)
     wheel_radius_m: float = param(0.317, 0.05, 5.0, "m", doc="r_w, for vehicle speeds at the wheel")
     allow_unmapped: bool = param(False, doc="accept unmapped required inputs (replay of partial logs)")
+    extrapolate_max_periods: float = param(
+        2.0, 0.0, 100.0, "periods",
+        doc="an `extrapolate` input is moved at most this many GenMsgCycleTime past its frame "
+            "(never beyond the frame's timeout); 0 = never")
 
 
 # ---------------------------------------------------------------- the compiled plan
@@ -215,6 +236,8 @@ class RxFrame:
     checked: tuple[tuple[int, float, float], ...]  # (index, lo, hi): DBC range narrower than the field, or float
     timeout_s: float                  # configured, 0 = from the cycle time
     cycle_time_s: float               # GenMsgCycleTime, 0 if none
+    extrapolated: tuple[int, ...] = ()  # codec indices of `extrapolate` inputs
+    extrapolate_max_s: float = 0.0    # horizon of the extrapolation (the timeout bounds it too)
 
 
 @dataclass(frozen=True)
@@ -369,6 +392,7 @@ def _compile_inputs(db: Database, mapping: MappingConfig) -> tuple[
     # pass 1: resolve every input, collect the signals each frame must decode
     rx_signals: dict[str, list[str]] = {}
     rx_messages: dict[str, Message] = {}
+    continuous: dict[tuple[str, str], tuple[bool, str]] = {}  # (frame, signal) -> (extrapolate, input)
     resolved_inputs = []
     unmapped: list[str] = []
     unmapped_required: list[str] = []
@@ -396,6 +420,10 @@ def _compile_inputs(db: Database, mapping: MappingConfig) -> tuple[
             if signal.name not in frame_signals:
                 frame_signals.append(signal.name)
             sources.append((message.name, signal.name))
+            flag, other = continuous.setdefault((message.name, signal.name), (m.extrapolate, name))
+            if flag != m.extrapolate:
+                raise MappingError(f"{base}.extrapolate: {message.name}.{signal.name} is also "
+                                   f"mapping.inputs.{other}, whose extrapolate is {flag}")
         resolved_inputs.append((name, m, sources, factor, offset))
 
     # pass 2: one RxFrame per frame (its mapped signals, then counter and CRC)
@@ -403,8 +431,11 @@ def _compile_inputs(db: Database, mapping: MappingConfig) -> tuple[
     frame_index: dict[str, int] = {}
     for message_name, frame_signals in rx_signals.items():
         frame_index[message_name] = len(rx_frames)
+        extrapolated = tuple(i for i, sig in enumerate(frame_signals)
+                             if continuous[(message_name, sig)][0])
         rx_frames.append(_rx_frame(rx_messages[message_name], frame_signals,
-                                   mapping.frames.get(message_name)))
+                                   mapping.frames.get(message_name), extrapolated,
+                                   mapping.extrapolate_max_periods))
 
     routes = tuple(
         InputRoute(name=name, attr=INPUTS[name][0],
@@ -414,7 +445,8 @@ def _compile_inputs(db: Database, mapping: MappingConfig) -> tuple[
     return tuple(rx_frames), routes, tuple(unmapped), tuple(unmapped_required)
 
 
-def _rx_frame(message: Message, names: list[str], cfg: FrameConfig | None) -> RxFrame:
+def _rx_frame(message: Message, names: list[str], cfg: FrameConfig | None,
+              extrapolated: tuple[int, ...], extrapolate_max_periods: float) -> RxFrame:
     key = f"mapping.frames.{message.name}"
     protection, e2e_names = _e2e(message, cfg)
     codec = _codec(message, names + list(e2e_names), key)
@@ -432,7 +464,11 @@ def _rx_frame(message: Message, names: list[str], cfg: FrameConfig | None) -> Rx
     return RxFrame(name=message.name, key=frame_key(message), codec=codec, protection=protection,
                    counter_index=len(names) if protection else -1,
                    crc_index=len(names) + 1 if protection else -1,
-                   checked=tuple(checked), timeout_s=timeout_s, cycle_time_s=cycle_time_s)
+                   checked=tuple(checked), timeout_s=timeout_s, cycle_time_s=cycle_time_s,
+                   extrapolated=extrapolated,
+                   # without a GenMsgCycleTime only the (configured) timeout bounds the horizon
+                   extrapolate_max_s=(extrapolate_max_periods * cycle_time_s if cycle_time_s
+                                      else math.inf if extrapolate_max_periods else 0.0))
 
 
 def _compile_outputs(db: Database, mapping: MappingConfig) -> tuple[TxFrame, ...]:

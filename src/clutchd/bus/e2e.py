@@ -14,6 +14,10 @@ all three are counted by the caller (``parser.InputParser``).
 
 from __future__ import annotations
 
+import functools
+import struct
+from collections.abc import Callable
+
 from cantools.database.can import Message
 
 from clutchd.bus.codec import BitField
@@ -60,6 +64,61 @@ def crc8_j1850(data: bytes | bytearray) -> int:
     return _crc8_update(CRC8_J1850_INIT, data) ^ CRC8_J1850_XOROUT
 
 
+# ---------------------------------------------------------------- per-frame CRC by 16-bit words
+#
+# The register is linear over GF(2): running it from state s over n bytes d gives
+#     R(s, d) = R(s, 0...0) ^ R(0, d),   R(0, d) = XOR_i R(0, d_i alone at byte i)
+# so the CRC of a fixed-length frame is a constant (ID bytes, init, final XOR and
+# the zero payload folded in) XOR one table value per 16-bit word of the payload,
+# with the CRC field's bits masked out inside the tables: 4 lookups for 8 bytes
+# instead of 8 dependent ones.
+
+_WORD = 16
+
+
+@functools.lru_cache(maxsize=None)
+def _byte_table(length: int, position: int) -> tuple[int, ...]:
+    """R(0, d) for the n-byte payload that is zero except byte ``position`` = index."""
+    table = _J1850_TABLE
+    out = []
+    for byte in range(256):
+        state = table[byte]
+        for _ in range(length - 1 - position):   # the zero bytes after it
+            state = table[state]
+        out.append(state)
+    return tuple(out)
+
+
+@functools.lru_cache(maxsize=None)
+def _word_table(length: int, first_byte: int, n_bytes: int, keep: int) -> bytes:
+    """R(0, d) for the word of ``n_bytes`` (1 or 2, little-endian) at ``first_byte``,
+    indexed by the word's value; bits outside ``keep`` count as zero."""
+    low = _byte_table(length, first_byte)
+    if n_bytes == 1:
+        return bytes(low[v & keep] for v in range(256))
+    high = _byte_table(length, first_byte + 1)
+    return bytes(low[v & keep & 0xFF] ^ high[(v & keep) >> 8] for v in range(1 << _WORD))
+
+
+def _compile_crc(length: int, seed: int, keep_mask: int) -> Callable[[bytes], int]:
+    """``compute_crc(data)`` for ``length``-byte payloads: the CRC of bus.md over the ID
+    (already in ``seed``, the register after the ID bytes) and ``data`` with the bits
+    outside ``keep_mask`` zeroed. ``data`` must be ``length`` bytes (struct raises otherwise)."""
+    words = [(i, min(2, length - i)) for i in range(0, length, 2)]
+    namespace: dict[str, object] = {
+        "unpack": struct.Struct("<" + "".join("H" if n == 2 else "B" for _, n in words)).unpack}
+    for k, (first, n) in enumerate(words):
+        namespace[f"t{k}"] = _word_table(length, first, n, (keep_mask >> (8 * first)) & ((1 << (8 * n)) - 1))
+    # R(seed, d) ^ xorout = R(seed, 0...0) ^ xorout ^ R(0, d)
+    constant = _crc8_update(seed, bytes(length)) ^ CRC8_J1850_XOROUT
+    names = [f"w{k}" for k in range(len(words))]
+    source = (f"def compute_crc(data):\n"
+              f"    {', '.join(names)}, = unpack(data)\n"
+              f"    return {' ^ '.join(f't{k}[{w}]' for k, w in enumerate(names))} ^ {constant}\n")
+    exec(compile(source, "<Protection.compute_crc>", "exec"), namespace)
+    return namespace["compute_crc"]  # type: ignore[return-value]
+
+
 def e2e_signal_names(frame: str, counter_signal: str = "", crc_signal: str = "") -> tuple[str, str]:
     """Counter and CRC signal names, defaulting to ``<FRAME>_Counter`` and ``<FRAME>_CRC``."""
     return counter_signal or f"{frame}_Counter", crc_signal or f"{frame}_CRC"
@@ -68,7 +127,7 @@ def e2e_signal_names(frame: str, counter_signal: str = "", crc_signal: str = "")
 class Protection:
     """J1850 counter + CRC of one frame, compiled once (constant ID prefix folded in)."""
 
-    __slots__ = ("frame_id", "length", "counter", "crc", "_seed", "_keep_mask")
+    __slots__ = ("frame_id", "length", "counter", "crc", "compute_crc", "_keep_mask")
 
     def __init__(self, frame_id: int, length: int, counter: BitField, crc: BitField) -> None:
         if counter.length != COUNTER_BITS or crc.length != CRC_BITS:
@@ -79,9 +138,11 @@ class Protection:
         self.counter = counter
         self.crc = crc
         # The two ID bytes are the same for every frame: run the register over them once.
-        self._seed = _crc8_update(CRC8_J1850_INIT, (frame_id & 0xFFFF).to_bytes(2, "little"))
+        seed = _crc8_update(CRC8_J1850_INIT, (frame_id & 0xFFFF).to_bytes(2, "little"))
         all_bits = (1 << (8 * length)) - 1
         self._keep_mask = all_bits & ~crc.bits_le(crc.mask)
+        # compute_crc(data): CRC of bus.md over the ID and ``data`` with the CRC bits zeroed
+        self.compute_crc: Callable[[bytes], int] = _compile_crc(length, seed, self._keep_mask)
 
     @classmethod
     def from_message(cls, message: Message, counter_signal: str = "",
@@ -95,11 +156,6 @@ class Protection:
         return cls(message.frame_id, message.length,
                    BitField(by_name[counter_name], message.length),
                    BitField(by_name[crc_name], message.length))
-
-    def compute_crc(self, data: bytes) -> int:
-        """CRC of bus.md over the ID and ``data`` with the CRC bits zeroed."""
-        zeroed = (int.from_bytes(data, "little") & self._keep_mask).to_bytes(self.length, "little")
-        return _crc8_update(self._seed, zeroed) ^ CRC8_J1850_XOROUT
 
     def check(self, data: bytes, counter: int, crc: int, last_counter: int) -> int:
         """Classify a received frame whose counter and CRC fields hold ``counter``, ``crc``.

@@ -24,7 +24,11 @@ In ``snapshot`` a frame is usable when valid and not stale: ``t - t_last <=
 timeout`` with timeout = ``mapping.frames.<F>.timeout_s`` or
 ``timeout_periods`` x GenMsgCycleTime. ``measurements_valid``: every required
 measurement input is finite; ``request_valid``: every required request input
-(HCU_1) is finite.
+(HCU_1) is finite. A continuous input (``mapping.inputs.<name>.extrapolate``;
+dbcmap's module doc says when to turn it on) is sampled at the tick instant, not
+at its frame's: linearly extrapolated from the frame's last two receptions
+(``_sample_at_tick``), so that speeds from ECUs on different phases are sampled
+at one instant.
 
 Plausibility of the torque request, in ``snapshot``: a request beyond
 ``request_torque_abs_max_nm`` is clamped to it (``request_abs``), and its
@@ -89,6 +93,7 @@ class _FrameState:
 
     __slots__ = ("frame", "length", "decode", "protection", "counter_index", "crc_index", "checked",
                  "timeout_s", "values", "t_last_s", "last_counter", "bucket", "valid", "usable",
+                 "extrapolated", "horizon_s", "sampled", "x_last", "x_prev", "t_seen_s", "t_prev_s",
                  *COUNTER_NAMES)
 
     def __init__(self, frame: RxFrame, validity: ValidityParams) -> None:
@@ -106,6 +111,18 @@ class _FrameState:
         self.bucket = 0
         self.valid = True
         self.usable = False
+        # sampling at the tick (``_sample_at_tick``): codec indices of the continuous signals,
+        # how far they may be extrapolated, the values the tick reads, the last two frames'
+        # values of the continuous signals and their times
+        self.extrapolated = frame.extrapolated
+        self.horizon_s = min(self.timeout_s, frame.extrapolate_max_s)
+        self.sampled = self.values
+        self.x_last = [NAN] * len(frame.codec.names)
+        self.x_prev = [NAN] * len(frame.codec.names)
+        self.t_seen_s = -math.inf
+        self.t_prev_s = -math.inf
+        if self.extrapolated:
+            self.sampled = [NAN] * len(frame.codec.names)
         for name in COUNTER_NAMES:
             setattr(self, name, 0)
 
@@ -113,6 +130,58 @@ class _FrameState:
 def _fresh(state: _FrameState, t_s: float) -> bool:
     """Not stale: the last accepted frame is at most ``timeout_s`` old (False if never seen)."""
     return t_s - state.t_last_s <= state.timeout_s
+
+
+def _sample_at_tick(state: _FrameState, t_s: float) -> None:
+    """``state.sampled`` = the latest values, the continuous ones moved to the tick ``t_s``.
+
+    A new frame is one whose ``t_last_s`` differs from the one seen at the previous tick;
+    the frame seen then becomes the previous one (t_0, x_0), the new one (t_1, x_1), and
+
+        x(t) = x_1 + (x_1 - x_0) * min(t - t_1, horizon) / (t_1 - t_0)
+
+    with horizon = ``extrapolate_max_periods`` x GenMsgCycleTime, at most the timeout
+    (dbcmap's module doc says why). No slope, the value is held: no previous frame, the
+    previous one more than a timeout before the latest, or its value NaN. A NaN latest
+    value stays NaN; a frame stamped after the tick is not moved back.
+    """
+    values = state.values
+    x_last, x_prev = state.x_last, state.x_prev
+    t_last_s = state.t_last_s
+    if t_last_s != state.t_seen_s:
+        for i in state.extrapolated:
+            x_prev[i] = x_last[i]
+            x_last[i] = values[i]
+        state.t_prev_s = state.t_seen_s
+        state.t_seen_s = t_last_s
+    sampled = state.sampled
+    sampled[:] = values
+    span_s = t_last_s - state.t_prev_s
+    ahead_s = min(t_s - t_last_s, state.horizon_s)
+    if not (0.0 < span_s <= state.timeout_s and ahead_s > 0.0):
+        return
+    gain = ahead_s / span_s
+    for i in state.extrapolated:
+        x_0 = x_prev[i]
+        if x_0 == x_0:
+            x_1 = x_last[i]
+            # x(t) = x_1 + (x_1 - x_0) (t - t_1) / (t_1 - t_0)
+            sampled[i] = x_1 + (x_1 - x_0) * gain
+
+
+def _range_failed(state: _FrameState, values: list[float]) -> bool:
+    """Set the values outside their DBC range (or non-finite) to NaN, counted; any such?"""
+    bad = False
+    for i, lo, hi in state.checked:
+        value = values[i]
+        if not lo <= value <= hi:
+            if math.isfinite(value):
+                state.out_of_range += 1
+            else:
+                state.non_finite += 1
+            values[i] = NAN
+            bad = True
+    return bad
 
 
 class InputParser:
@@ -170,31 +239,22 @@ class InputParser:
             if protection is not None:
                 counter = values[state.counter_index]
                 result = protection.check(data, counter, values[state.crc_index], state.last_counter)
-                if result == E2E_CRC_ERROR:
-                    state.crc_error += 1
-                    self._bad(state)
-                    return
-                if result == E2E_COUNTER_REPEAT:
-                    state.counter_repeat += 1
-                    self._bad(state)
-                    return
-                if result == E2E_COUNTER_JUMP:
-                    state.counter_jump += 1
-                    self.counter_jumps += 1
+                if result:          # not E2E_OK (the one test on the common path)
+                    if result == E2E_CRC_ERROR:
+                        state.crc_error += 1
+                        self._bad(state)
+                        return
+                    if result == E2E_COUNTER_REPEAT:
+                        state.counter_repeat += 1
+                        self._bad(state)
+                        return
+                    if result == E2E_COUNTER_JUMP:   # frames were lost; this one is kept
+                        state.counter_jump += 1
+                        self.counter_jumps += 1
                 state.last_counter = counter
-            bad = False
-            for i, lo, hi in state.checked:
-                value = values[i]
-                if not lo <= value <= hi:
-                    if math.isfinite(value):
-                        state.out_of_range += 1
-                    else:
-                        state.non_finite += 1
-                    values[i] = NAN
-                    bad = True
             state.values = values
             state.t_last_s = t_s
-            if bad:
+            if state.checked and _range_failed(state, values):
                 self._bad(state)
             elif state.bucket:
                 self._good(state)
@@ -221,15 +281,19 @@ class InputParser:
         """Fill ``inp`` (in place) with the inputs at ``t_s``: SI values or NaN, validity flags."""
         for state in self._frames:
             state.usable = state.valid and _fresh(state, t_s)
+            if state.extrapolated:
+                _sample_at_tick(state, t_s)
+            else:
+                state.sampled = state.values
         for attr, sources, factor, offset in self._routes:
             if len(sources) == 1:
                 state, i = sources[0]
-                bus_value = state.values[i] if state.usable else NAN
+                bus_value = state.sampled[i] if state.usable else NAN
             else:
                 # combine "mean"; NaN if any source is missing
                 total = 0.0
                 for state, i in sources:
-                    total += state.values[i] if state.usable else NAN
+                    total += state.sampled[i] if state.usable else NAN
                 bus_value = total / len(sources)
             # internal = factor * bus + offset (dbcmap: unit on the bus -> internal unit)
             setattr(inp, attr, factor * bus_value + offset)

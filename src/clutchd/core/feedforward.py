@@ -115,10 +115,14 @@ class Feedforward:
             else:
                 mode = CTRL_TORQUE
                 target = pressure_for_torque(self.fn, abs(torque_req_nm), alpha, beta_bar)
-            target = min(max(target, p.p_min_bar), p.p_max_bar)
-        # rate limit
+            # clamp, as min(max(target, p_min), p_max) (a NaN passes through)
+            target = p.p_min_bar if p.p_min_bar > target else target
+            target = p.p_max_bar if p.p_max_bar < target else target
+        # rate limit, as min(max(target - previous, -down), up)
         previous = self.p_bar
-        p_t = previous + min(max(target - previous, -down), up)
+        change = target - previous
+        change = -down if -down > change else change
+        p_t = previous + (up if up < change else change)
         self.p_bar = p_t
         self.current_ma = self.current_for_pressure(p_t)
         self.ctrl_mode = mode

@@ -16,6 +16,7 @@ sure no path does.
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import dataclass
 
 from clutchd.core.schema import param, require
@@ -29,6 +30,7 @@ COUNTER_NAMES: tuple[str, ...] = (
 _TELEMETRY_FLOATS: tuple[str, ...] = (
     "est_clutch_torque_nm", "est_eng_torque_nm", "slope_gain", "parallel_shift_bar", "torque_constant",
 )
+_telemetry = operator.attrgetter(*_TELEMETRY_FLOATS)
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,9 @@ class OutputGate:
         self.counters: dict[str, int] = {name: 0 for name in COUNTER_NAMES}
 
     def _limit(self, value: float, last: float, lo: float, hi: float, step: float, kind: str) -> float:
+        # the usual tick: inside both limits, passes unchanged (NaN fails the first comparison)
+        if lo <= value <= hi and -step <= value - last <= step:
+            return value
         counters = self.counters
         if not math.isfinite(value):
             counters[kind + "_nonfinite"] += 1
@@ -79,12 +84,14 @@ class OutputGate:
 
     def apply(self, out: TickOutputs) -> TickOutputs:
         p = self.params
-        self.last_pressure_bar = out.target_pressure_bar = self._limit(
+        out.target_pressure_bar = self.last_pressure_bar = self._limit(
             out.target_pressure_bar, self.last_pressure_bar, p.p_min_bar, p.p_max_bar, self._p_step, "pressure")
-        self.last_current_ma = out.target_current_ma = self._limit(
+        out.target_current_ma = self.last_current_ma = self._limit(
             out.target_current_ma, self.last_current_ma, p.c_min_ma, p.c_max_ma, self._c_step, "current")
-        for name in _TELEMETRY_FLOATS:
-            if not math.isfinite(getattr(out, name)):
-                self.counters["telemetry_nonfinite"] += 1
-                setattr(out, name, 0.0)
+        # the sum of finite floats is finite unless it overflows; then each is checked anyway
+        if not math.isfinite(sum(_telemetry(out))):
+            for name in _TELEMETRY_FLOATS:
+                if not math.isfinite(getattr(out, name)):
+                    self.counters["telemetry_nonfinite"] += 1
+                    setattr(out, name, 0.0)
         return out

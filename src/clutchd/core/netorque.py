@@ -18,8 +18,10 @@ Symbols (SI; names in code carry the unit)
     w_e       eng_speed_rad_s             rad/s      engine speed
     w_m       mot_speed_rad_s             rad/s      motor speed (= w_t, gear locked)
     w_t       trans_in_speed_rad_s        rad/s      transmission input speed
+    w_s       (1-k_m) w_t + k_m w_m       rad/s      shaft input speed used in N10
+    k_m       w_m_weight                  -          share of w_m in w_s
     w_w       wheel_speed_rad_s           rad/s      wheel speed
-    w_rel     w_t/(i_t i_f) - w_w         rad/s      output shaft twist rate
+    w_rel     w_s/(i_t i_f) - w_w         rad/s      output shaft twist rate
     d_a       piston_pos_mm               mm         engine clutch piston position
     J_e       J_e_kgm2                    kg m^2     engine side inertia
     J_mc      J_mc_kgm2 = J_m + J_c       kg m^2     motor + transmission input (N6)
@@ -29,6 +31,7 @@ Symbols (SI; names in code carry the unit)
     l, l_hat  l_hat                       -          torque constant, its estimate
     l_avg     l_avg                       -          long-horizon average torque constant
     mu, nu    mu, nu_nm2                  -, Nm^2    normalized gradient gain and offset
+    l_k       (per period)                -          |dT_e_back|/|dT_e_nom| of one period
     L1, L2    L1_mm, L2_mm                mm         period 1 piston window (N21)
     a, b      p2_torque_min_nm, p2_wh...  Nm, rad/s  period 2 torque/wheel speed (N22)
     g_lo,g_hi p2_gear_hold_min/max_s      s          period 2 gear holding window (N22)
@@ -57,20 +60,34 @@ Departures from the printed paper, and why
   the single-period error is attenuated to about sqrt(mu/(2 - mu)) = 0.42 of itself in
   l_hat, while l = 1 -> 1/0.7 still settles within 0.03 in about 10 periods.
 * The paper does not say how it differentiates. Here every signal entering a difference
-  (w_e, w_m, w_t, w_w, T_m, T_e_nom) passes through the same critically damped low pass
+  (w_e, w_m, w_s, w_w, T_m, T_e_nom) passes through the same critically damped low pass
   ``H = w0^2/(s + w0)^2`` (exact ZOH, ``FilteredSignal``) and is read at mid-tick: torques
   as ``(y_k + y_{k-1})/2``, accelerations as the filtered derivative
   ``(y_k - y_{k-1})/dt`` of w_e and w_m (never raw differences of quantized speeds), the
   shaft integral by the midpoint rule. Because every term sees the same H at the same
   instant, the filter's delay cancels in ``dT_e_back`` versus ``dT_e_nom`` (like for
   like) and the sampled Newton identity holds exactly (see ``FilteredSignal``).
+* N10 takes the transmission input speed w_t. Every application period has the
+  transmission clutch locked (gear held, no shift: the paper's own assumption, N5-N6),
+  so the motor speed w_m measures the same shaft; the sensor noise integrates into the
+  shaft angle (a random walk: the paper's "accumulated by sensor noise"), so N10 uses the
+  inverse-variance mean ``w_s = (1 - k_m) w_t + k_m w_m`` with ``k_m = w_m_weight``
+  (0.8 = sigma_t^2/(sigma_t^2 + sigma_m^2) for a 0.5 rpm resolver and a 1 rpm Hall
+  sensor; 0 gives N10 as printed). The speed checks below still apply to w_t and w_m.
 * Added guards the paper leaves implicit: a period is discarded (and counted by reason)
   when a sample inside it is missing or implausible (NaN/inf, ``measurements_valid``
   False, out of range, a speed step no vehicle can make), the gear is not a table gear
   or changes, a shift is active, it began before the filters settled after missing data
   or a gear change, period 1 lasts longer than ``period1_max_s``, ``|dT_e_nom|`` is not
-  above ``dT_nom_min_nm``, or the measured ratio is implausible (opposite signs, or
-  ``|dT_e_back|/|dT_e_nom|`` outside ``[l_min/ratio_gate, l_max*ratio_gate]``).
+  above ``dT_nom_min_nm``, the measured ratio is implausible (opposite signs, or
+  ``l_k = |dT_e_back|/|dT_e_nom|`` outside ``[l_min/ratio_gate, l_max*ratio_gate]``), or
+  it is an outlier: once ``outlier_min_periods`` periods are averaged, ``|l_k - l_avg|
+  > outlier_rel * l_avg``. A run of ``outlier_max_in_row`` outliers means the average
+  is stale (a changed engine or ECU): from then on periods are learned from again until
+  one agrees with the average, so the gate cannot lock l out. The gate is for gross
+  errors (a glitching ECU or sensor), not noise: one period's l_k scatters by about 25 %
+  rms on the virtual vehicle's drive cycle, so the default 0.75 sits at 3 sigma; a
+  narrower gate cuts into that scatter and drags l_avg towards its early value.
 * Long-horizon average (N, section 3: "the torque constant should be averaged over a long
   period of time ... while the estimated and nominal engine net torque data are
   accumulated"): each accepted period measures its own torque constant
@@ -164,8 +181,18 @@ class NetTorqueParams:
         2.0, 1.0, 100.0, "-",
         "a period with |dT_e_back|/|dT_e_nom| outside [l_min/gate, l_max*gate] is discarded")
     avg_periods: int = param(20, 1, 100000, "periods", "horizon of the long-horizon average l_avg")
+    outlier_rel: float = param(0.75, 0.0, 100.0, "-",
+                               "a period with |l_k - l_avg| above this times l_avg is an outlier")
+    outlier_min_periods: int = param(10, 0, 100000, "periods",
+                                     "the outlier gate acts once this many periods are averaged")
+    outlier_max_in_row: int = param(5, 1, 100000, "periods",
+                                    "after this many outliers in a row the average is stale: "
+                                    "periods are learned from again until one agrees with it")
     observer_uses: Literal["instantaneous", "averaged"] = param(
         "averaged", doc="torque constant handed to the observer: l_hat or l_avg")
+    w_m_weight: float = param(0.8, 0.0, 1.0, "-",
+                              "share k_m of the motor speed in the shaft input speed of N10, "
+                              "w_s = (1 - k_m) w_t + k_m w_m (transmission clutch locked)")
     deriv_filter_hz: float = param(5.0, 0.1, 100.0, "Hz",
                                    "w0/(2 pi) of the w0^2/(s+w0)^2 filter on every signal")
     filter_settle_s: float = param(0.3, 0.0, 10.0, "s",
@@ -210,6 +237,7 @@ DISCARD_REASONS: tuple[str, ...] = (
     "too_long",       # period 1 longer than period1_max_s
     "small_change",   # |dT_e_nom| not above dT_nom_min_nm
     "implausible",    # dT_e_back and dT_e_nom of opposite sign, or their ratio out of the gate
+    "outlier",        # l_k far from the running average l_avg
 )
 ACCEPTED = "accepted"
 
@@ -332,7 +360,7 @@ class NetTorqueEstimator:
         w0 = 2.0 * math.pi * p.deriv_filter_hz
         self._f_we = FilteredSignal(w0, dt_s)
         self._f_wm = FilteredSignal(w0, dt_s)
-        self._f_wt = FilteredSignal(w0, dt_s)
+        self._f_ws = FilteredSignal(w0, dt_s)  # w_s, the shaft input speed of N10
         self._f_ww = FilteredSignal(w0, dt_s)
         self._f_tm = FilteredSignal(w0, dt_s)
         self._f_te = FilteredSignal(w0, dt_s)
@@ -340,6 +368,7 @@ class NetTorqueEstimator:
         self._gear_prev = 0          # 0: none / unknown
         self._gear_hold_ticks = 0    # t_s in ticks
         self._prev_w_e = self._prev_w_m = self._prev_w_t = self._prev_w_w = 0.0  # last valid
+        self._outliers_in_row = 0    # consecutive periods discarded as outliers
 
     @property
     def torque_constant(self) -> float:
@@ -382,17 +411,19 @@ class NetTorqueEstimator:
         valid = self._sample_valid(inp.measurements_valid, w_e, w_m, w_t, w_w, T_m, T_e_nom,
                                    gear_raw, shift, d_a)
         if valid:
+            # w_s = (1 - k_m) w_t + k_m w_m: one shaft, two sensors (module doc)
+            w_s = w_t + p.w_m_weight * (w_m - w_t)
             if self._valid_ticks == 0:
                 self._f_we.reset(w_e)
                 self._f_wm.reset(w_m)
-                self._f_wt.reset(w_t)
+                self._f_ws.reset(w_s)
                 self._f_ww.reset(w_w)
                 self._f_tm.reset(T_m)
                 self._f_te.reset(T_e_nom)
             else:
                 self._f_we.update(w_e)
                 self._f_wm.update(w_m)
-                self._f_wt.update(w_t)
+                self._f_ws.update(w_s)
                 self._f_ww.update(w_w)
                 self._f_tm.update(T_m)
                 self._f_te.update(T_e_nom)
@@ -485,8 +516,8 @@ class NetTorqueEstimator:
 
     # ------------------------------------------------------------- periods
     def _w_rel(self, ratio: float) -> float:
-        """Filtered output shaft twist rate at the wheel, w_t/(i_t i_f) - w_w, at mid-tick."""
-        return self._f_wt.mid / ratio - self._f_ww.mid
+        """Filtered output shaft twist rate at the wheel, w_s/(i_t i_f) - w_w, at mid-tick."""
+        return self._f_ws.mid / ratio - self._f_ww.mid
 
     def _inertia_nm(self) -> float:
         """J_e dw_e + J_mc dw_m (N7) at mid-tick, from the filtered derivatives."""
@@ -528,7 +559,7 @@ class NetTorqueEstimator:
             else:
                 # N10, integral restarted at t0: mid-tick to mid-tick is the midpoint rule
                 # on the filtered twist rate of the previous tick
-                pr.twist_rad += (self._f_wt.y_prev / pr.ratio - self._f_ww.y_prev) * self.dt_s
+                pr.twist_rad += (self._f_ws.y_prev / pr.ratio - self._f_ww.y_prev) * self.dt_s
         pr.n_ticks += 1
         if pr.kind == "period1" and pr.n_ticks > self._p1_max_ticks:
             self._spoil(pr, "too_long")
@@ -556,11 +587,13 @@ class NetTorqueEstimator:
             if not abs_nom > p.dT_nom_min_nm:
                 pr.reason = "small_change"
             else:
-                # this period's own torque constant (N12 with the backward change)
+                # this period's own torque constant l_k (N12 with the backward change)
                 l_period = abs(dT_back) / abs_nom
                 if (dT_back * dT_nom <= 0.0 or l_period < p.l_min / p.ratio_gate
                         or l_period > p.l_max * p.ratio_gate):
                     pr.reason = "implausible"
+                elif self._outlier(l_period):
+                    pr.reason = "outlier"
                 else:
                     self._adapt(dT_nom, dT_back, l_period)
         accepted = pr.reason == ACCEPTED
@@ -568,6 +601,18 @@ class NetTorqueEstimator:
             self.n_discarded[pr.reason] += 1
         self.last_period = PeriodRecord(pr.kind, pr.t_start_s, t_s, pr.gear, dT_nom, dT_back,
                                         accepted, pr.reason)
+
+    def _outlier(self, l_period: float) -> bool:
+        """|l_k - l_avg| > outlier_rel l_avg once the average is established (module doc)."""
+        p = self.params
+        if (self.n_periods < p.outlier_min_periods
+                or abs(l_period - self.l_avg) <= p.outlier_rel * self.l_avg):
+            self._outliers_in_row = 0
+            return False
+        if self._outliers_in_row >= p.outlier_max_in_row:
+            return False            # a long run: the average is stale, learn again
+        self._outliers_in_row += 1
+        return True
 
     def _adapt(self, dT_nom: float, dT_back: float, l_period: float) -> None:
         """Normalized gradient on the torque constant, projection, long-horizon average."""
