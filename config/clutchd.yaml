@@ -223,6 +223,7 @@ loop:
   period_s: 0.01
   ccu3_every: 10
   rx_mode: auto
+  frame_stamps: auto
   status_interval_s: 1.0
   lateness_window: 6000
 control:

@@ -27,8 +27,9 @@ CLOCK_MONOTONIC = 1
 TFD_TIMER_ABSTIME = 1
 TFD_NONBLOCK = os.O_NONBLOCK
 TFD_CLOEXEC = os.O_CLOEXEC
-# A frame is handed over within a tick or two of its reception: an older bus stamp is on
-# another time base (a device's own clock), not a frame that old.
+# A bus stamp older than this is on another time base (none at all, a device's own clock),
+# not a frame that old: a stalled loop (a stopped process) may leave frames queued for
+# hundreds of ms, and those must read as old, not as fresh.
 FRAME_STAMP_MAX_AGE_S = 1.0
 
 

@@ -53,6 +53,11 @@ class LoopConfig:
     period_s: float = param(0.01, 0.001, 0.1, "s", "control tick")
     ccu3_every: int = param(10, 1, 1000, "ticks", "CCU_3 is sent every this many ticks")
     rx_mode: Literal["auto", "poll"] = "auto"
+    # when a frame was received: "bus" = the interface's own stamp (socketcan: the kernel's;
+    # needs stamps on the wall clock), "arrival" = the loop's clock when the frame is handed
+    # over, "auto" = "bus" for socketcan and virtual, "arrival" for other interfaces (whose
+    # device clocks may drift from the wall clock)
+    frame_stamps: Literal["auto", "bus", "arrival"] = "auto"
     status_interval_s: float = param(1.0, 0.05, 3600.0, "s", "STATUS= line period")
     lateness_window: int = param(6000, 10, 10_000_000, "ticks", "ticks kept for lateness p99")
 

@@ -114,6 +114,21 @@ def load_learned(cfg: Config, path: Path | None) -> tuple[LearnedState | None, s
     return state, problem
 
 
+# interfaces whose frames are stamped on the wall clock (the kernel's SO_TIMESTAMP, the
+# sender's time.time()): ``loop.frame_stamps: auto`` uses their stamps
+WALL_CLOCK_STAMPS = frozenset({"socketcan", "virtual"})
+
+
+def _frame_time(cfg: Config, clock: Clock):
+    """How the receiver dates a frame (``loop.frame_stamps``): the bus's stamp on the loop's
+    clock, or None (the clock at hand-over). A simulated clock always takes the stamp: the
+    simulated buses stamp simulated time."""
+    mode = cfg.loop.frame_stamps
+    if mode == "auto":
+        mode = "bus" if cfg.can.get("interface") in WALL_CLOCK_STAMPS else "arrival"
+    return clock.frame_time if mode == "bus" or not clock.real_time else None
+
+
 @dataclass
 class ServiceCounters:
     saves: int = 0
@@ -167,7 +182,7 @@ class Service:
         self.inputs = self.pipeline.inputs
         sup = cfg.supervision
         self.link = BusLink(bus, self._on_frame, plan.tx_keys, mode=rx_mode or cfg.loop.rx_mode,
-                            clock=clock.now, frame_time=clock.frame_time, opener=opener,
+                            clock=clock.now, frame_time=_frame_time(cfg, clock), opener=opener,
                             filters=self.parser.filters(own_ids=True),
                             reopen_after_s=sup.reopen_after_s, backoff_min_s=sup.reopen_backoff_min_s,
                             backoff_max_s=sup.reopen_backoff_max_s, open_in_thread=clock.real_time)

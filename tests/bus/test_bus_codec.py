@@ -194,8 +194,22 @@ BO_ 12 ACROSS: 7 PT
 STRUCT_LAYOUT_MESSAGES = _comparable(cantools.database.load_string(STRUCT_LAYOUTS_DBC, database_format="dbc"))
 
 
-def test_struct_layouts_cover_every_width():
-    assert [m.name for m in STRUCT_LAYOUT_MESSAGES] == ["WIDTHS", "WIDE", "ACROSS"]
+def test_struct_layouts_take_the_whole_byte_fields_from_struct():
+    """The struct path really carries these fields (else the integer path would hide its loss)."""
+    from clutchd.bus.codec import BitField, _Field, _struct_layout
+
+    def layout(message):
+        fields = [_Field(BitField(sig, message.length), 0, 1, 0, 0) for sig in message.signals]
+        fmt, _, by_struct = _struct_layout(fields, message.length)
+        return fmt, sorted(message.signals[i].name for i in by_struct)
+
+    widths, wide, across = STRUCT_LAYOUT_MESSAGES
+    fmt, from_struct = layout(widths)
+    assert fmt.startswith("<") and set("IHBB") <= set(fmt.upper())
+    assert from_struct == ["Low3", "Mid2", "S32", "S8", "Top3", "U16"]
+    assert layout(wide) == ("<Q", ["U64"])
+    _, from_struct = layout(across)
+    assert "U32" in from_struct and "Across" not in from_struct       # across a byte border
 
 
 @SETTINGS

@@ -301,6 +301,20 @@ def test_continuous_speed_received_at_a_phase_is_sampled_at_the_tick(ecu, can_kw
         node.bus.shutdown()
 
 
+def test_two_frames_in_a_burst_give_no_slope(ecu, can_kwargs, ecu_bus):
+    """One quantization step between frames 0.2 ms apart would be a 250 rpm/s slope: held."""
+    node = _extrapolating(can_kwargs, wheel_speed=InputMap("ESC_1.WheelSpeed", unit="rpm", extrapolate=True))
+    try:
+        for k, (t_frame, rpm) in enumerate(((0.0099, 300.0), (0.0199, 300.0), (0.0201, 300.0 + WHEEL_LSB_RPM))):
+            ecu_bus.send(ecu.message("ESC_1", {"WheelSpeed": rpm}, t_s=t_frame))
+            if k < 2:
+                node.tick((k + 1) * PERIOD_S)
+        inp = node.tick(3 * PERIOD_S)
+        assert inp.wheel_speed_rad_s / RPM == pytest.approx(300.0 + WHEEL_LSB_RPM, abs=1e-6)
+    finally:
+        node.bus.shutdown()
+
+
 def test_extrapolation_stops_at_its_horizon_and_stale_is_still_nan(ecu, can_kwargs, ecu_bus):
     node = _extrapolating(can_kwargs, wheel_speed=InputMap("ESC_1.WheelSpeed", unit="rpm",
                                                            extrapolate=True))

@@ -42,3 +42,26 @@ def test_receiver_delivers_the_reception_time_of_a_frame_drained_later():
         rx.shutdown()
         tx.shutdown()
     assert got == [9.991, 9.996]
+
+
+def test_bus_stamps_are_used_only_where_they_are_on_the_wall_clock():
+    import dataclasses
+
+    from clutchd import config as config_mod
+    from clutchd.service import _frame_time
+
+    cfg = config_mod.load()
+    live, sim = MonotonicClock(use_timerfd=False), SimClock()
+
+    def with_(interface, stamps="auto"):
+        return dataclasses.replace(cfg, can={"interface": interface, "channel": "x"},
+                                   loop=dataclasses.replace(cfg.loop, frame_stamps=stamps))
+
+    assert _frame_time(with_("socketcan"), live) == live.frame_time
+    assert _frame_time(with_("virtual"), live) == live.frame_time
+    # a device clock converted once at open drifts from the wall clock: the time of hand-over
+    assert _frame_time(with_("pcan"), live) is None
+    assert _frame_time(with_("pcan", "bus"), live) == live.frame_time
+    assert _frame_time(with_("socketcan", "arrival"), live) is None
+    # the simulated buses stamp simulated time, whatever the interface
+    assert _frame_time(with_("pcan", "arrival"), sim) == sim.frame_time

@@ -22,7 +22,7 @@ method.md 5's shaft twist integral (N10) of ``w_t/(i_t i_f) - w_w`` turns that
 skew into a torque error (with the wheel decelerating at a, a skew dt between
 w_t and w_w integrates to k_o a dt over the period). The parser
 (``InputParser.snapshot``) moves such a signal to the tick instant by linear
-extrapolation from its last two frames, over at most ``extrapolate_max_periods``
+extrapolation from its two latest frames the ticks saw, over at most ``extrapolate_max_periods``
 x GenMsgCycleTime (and never beyond the frame's timeout); a signal without a
 slope (first frame, or the one before missing) is held, and NaN stays NaN. It
 needs frames stamped with their reception time: the frame's own timestamp in a
@@ -134,7 +134,7 @@ class InputMap:
     unit: str = param("", doc='unit on the bus; "" = the DBC signal\'s unit')
     required: bool = param(False, doc="needed for measurements_valid / request_valid")
     extrapolate: bool = param(False, doc="continuous signal: sampled at the tick by linear "
-                                         "extrapolation from its last two frames")
+                                         "extrapolation from its two latest frames the ticks saw")
 
     def __post_init__(self) -> None:
         require(not (self.signal and self.signals), "give either signal or signals, not both")

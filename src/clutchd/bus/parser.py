@@ -26,7 +26,7 @@ timeout`` with timeout = ``mapping.frames.<F>.timeout_s`` or
 measurement input is finite; ``request_valid``: every required request input
 (HCU_1) is finite. A continuous input (``mapping.inputs.<name>.extrapolate``;
 dbcmap's module doc says when to turn it on) is sampled at the tick instant, not
-at its frame's: linearly extrapolated from the frame's last two receptions
+at its frame's: linearly extrapolated from the two latest frames the ticks saw
 (``_sample_at_tick``), so that speeds from ECUs on different phases are sampled
 at one instant.
 
@@ -60,6 +60,9 @@ from clutchd.core.types import TickInputs
 
 NAN = math.nan
 STANDARD_ID_MASK = 0x7FF
+# Two frames closer than this many periods (a gateway's burst, a late frame and its
+# successor) give no slope: the gain ahead/span stays <= horizon / (this x period).
+EXTRAPOLATE_MIN_SPAN_PERIODS = 0.5
 EXTENDED_ID_MASK = 0x1FFFFFFF
 
 
@@ -93,7 +96,7 @@ class _FrameState:
 
     __slots__ = ("frame", "length", "decode", "protection", "counter_index", "crc_index", "checked",
                  "timeout_s", "values", "t_last_s", "last_counter", "bucket", "valid", "usable",
-                 "extrapolated", "horizon_s", "sampled", "x_last", "x_prev", "t_seen_s", "t_prev_s",
+                 "extrapolated", "horizon_s", "min_span_s", "sampled", "x_last", "x_prev", "t_seen_s", "t_prev_s",
                  *COUNTER_NAMES)
 
     def __init__(self, frame: RxFrame, validity: ValidityParams) -> None:
@@ -116,6 +119,7 @@ class _FrameState:
         # values of the continuous signals and their times
         self.extrapolated = frame.extrapolated
         self.horizon_s = min(self.timeout_s, frame.extrapolate_max_s)
+        self.min_span_s = EXTRAPOLATE_MIN_SPAN_PERIODS * frame.cycle_time_s
         self.sampled = self.values
         self.x_last = [NAN] * len(frame.codec.names)
         self.x_prev = [NAN] * len(frame.codec.names)
@@ -142,7 +146,9 @@ def _sample_at_tick(state: _FrameState, t_s: float) -> None:
 
     with horizon = ``extrapolate_max_periods`` x GenMsgCycleTime, at most the timeout
     (dbcmap's module doc says why). No slope, the value is held: no previous frame, the
-    previous one more than a timeout before the latest, or its value NaN. A NaN latest
+    previous one more than a timeout before the latest or less than
+    ``EXTRAPOLATE_MIN_SPAN_PERIODS`` periods (a burst: one quantization step over a
+    tiny span would be a huge slope), or its value NaN. A NaN latest
     value stays NaN; a frame stamped after the tick is not moved back.
     """
     values = state.values
@@ -158,7 +164,7 @@ def _sample_at_tick(state: _FrameState, t_s: float) -> None:
     sampled[:] = values
     span_s = t_last_s - state.t_prev_s
     ahead_s = min(t_s - t_last_s, state.horizon_s)
-    if not (0.0 < span_s <= state.timeout_s and ahead_s > 0.0):
+    if not (state.min_span_s <= span_s <= state.timeout_s and span_s > 0.0 and ahead_s > 0.0):
         return
     gain = ahead_s / span_s
     for i in state.extrapolated:
