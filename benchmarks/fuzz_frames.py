@@ -37,6 +37,9 @@ from clutchd.bus.transport import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED
 from clutchd.core.types import OUTPUT_SIGNAL_NAMES
 from clutchd.service import Service
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+from ecu_helpers import ManualClock  # noqa: E402
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 FLOAT_DBC = REPO / "tests" / "bus" / "data" / "field_like.dbc"
 GOAL_FRAMES = 1_000_000
@@ -44,21 +47,6 @@ FRAMES_PER_TICK = 20
 PERIOD_S = 0.01
 FLOAT_SPECIALS = (math.nan, math.inf, -math.inf, 5e-324, -0.0, 3.4e38, 1e-45)
 
-
-class _Clock:
-    real_time = False
-
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
-
-    def frame_time(self, stamp_s: float) -> float:
-        return self.t
-
-    async def sleep_until(self, t_s: float) -> None:  # never awaited: ticks are called directly
-        self.t = t_s
 
 
 def _plan(cfg):
@@ -159,7 +147,7 @@ def main() -> int:
     logging.basicConfig(level=logging.CRITICAL)   # clutchd logs each fault episode; a million here
     cfg = config_mod.load()
     plan = _plan(cfg)
-    clock = _Clock()
+    clock = ManualClock()
     bus = LoopbackBus("fuzz")
     service = Service(cfg, plan, bus, clock, rx_mode="poll")
     gen = Generator(plan, random.Random(args.seed))

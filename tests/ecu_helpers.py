@@ -1,4 +1,5 @@
-"""Helpers of the bus tests: paths, a reference CRC, an ECU encoder independent of clutchd's codec."""
+"""Helpers of the tests and benchmarks: paths, a reference CRC, an ECU encoder independent of
+clutchd's codec, the inputs of a steady slip engagement, a clock set by hand."""
 
 from __future__ import annotations
 
@@ -14,6 +15,34 @@ CLUTCHD_DBC = REPO / "dbc" / "clutchd.dbc"
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
 TOYOTA_DBCS = [REAL_DATA / n for n in ("_toyota_2017.dbc", "_toyota_adas_standard.dbc",
                                        "toyota_new_mc_pt.dbc")]
+
+# A steady slip engagement at idle, as the ECUs report it (p_t ~ f_n^-1(40 Nm) ~ 2.4 bar).
+STEADY = {
+    "EMS_1": {"EngSpeed": 800.0, "EngTorqueNom": 40.0, "EngAirFlow": 12.0},
+    "MCU_1": {"MotSpeed": 0.0, "MotTorque": 0.0},
+    "TCU_1": {"TransInSpeed": 0.0, "GearActual": 0, "ShiftActive": 0},
+    "ESC_1": {"WheelSpeed": 0.0},
+    "ECA_1": {"PistonPos": 6.0, "PistonPress": 2.0, "OilTemp": 60},
+    "HCU_1": {"ClutchTorqueReq": 40.0, "ClutchModeReq": 1},
+}
+
+
+class ManualClock:
+    """A clock the caller sets (``t``); nothing sleeps on it: ticks are called directly."""
+
+    real_time = False
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def frame_time(self, stamp_s: float) -> float:
+        return self.t
+
+    async def sleep_until(self, t_s: float) -> None:  # pragma: no cover - never awaited
+        self.t = t_s
 
 
 def reference_crc8_j1850(data: bytes) -> int:

@@ -998,7 +998,7 @@ def print_summary(result: LogResult) -> None:
           + (f"; channels {', '.join(log['channels'])} mixed (select one with --channel)"
              if len(log["channels"]) > 1 and log["other_channel"] == 0 else ""))
     if not s["ticks"]:
-        print(f"  nothing to replay: no frame of the mapped IDs"
+        print("  nothing to replay: no frame of the mapped IDs"
               + (f" on channel {result.channel}" if result.channel else "")
               + (f" (channels in the log: {', '.join(log['channels'])})" if log["channels"] else ""))
         return

@@ -24,21 +24,12 @@ from clutchd.core.feedforward import pressure_for_torque
 from clutchd.core.tptm import MonotoneMap
 from clutchd.core.types import CTRL_FALLBACK, CTRL_TORQUE
 from clutchd.service import FAULT_FLAG_BUS, Service
-from ecu_helpers import Ecu
+from ecu_helpers import STEADY, Ecu
 
 PERIOD_S = 0.01
 CCU_1, CCU_2 = 0x200, 0x210
 _channels = itertools.count()
 
-# A steady slip engagement at idle, as the ECUs report it (p_t ~ f_n^-1(40 Nm) ~ 2.4 bar).
-STEADY = {
-    "EMS_1": {"EngSpeed": 800.0, "EngTorqueNom": 40.0, "EngAirFlow": 12.0},
-    "MCU_1": {"MotSpeed": 0.0, "MotTorque": 0.0},
-    "TCU_1": {"TransInSpeed": 0.0, "GearActual": 0, "ShiftActive": 0},
-    "ESC_1": {"WheelSpeed": 0.0},
-    "ECA_1": {"PistonPos": 6.0, "PistonPress": 2.0, "OilTemp": 60},
-    "HCU_1": {"ClutchTorqueReq": 40.0, "ClutchModeReq": 1},
-}
 
 
 class Restbus:
@@ -54,6 +45,13 @@ class Restbus:
         self.extra = None
         self.received: list[tuple[float, can.Message]] = []    # (arrival time, clutchd's frame)
 
+    def send_cycle(self, k: int, t_s: float = 0.0) -> None:
+        """Period ``k``'s frames (E2E counter k mod 16), stamped ``t_s``, but the silent ones."""
+        for frame, payloads in self.payloads.items():
+            if frame not in self.silent:
+                self.bus.send(can.Message(timestamp=t_s, arbitration_id=self.ids[frame],
+                                          is_extended_id=False, data=payloads[k % 16]))
+
     async def run(self, until_s: float) -> None:
         for k in itertools.count():
             t = k * PERIOD_S
@@ -62,10 +60,7 @@ class Restbus:
             await self.clock.sleep_until(t)
             while (m := self.bus.recv(0)) is not None:
                 self.received.append((t, m))
-            for frame, payloads in self.payloads.items():
-                if frame not in self.silent:
-                    self.bus.send(can.Message(timestamp=t, arbitration_id=self.ids[frame],
-                                              is_extended_id=False, data=payloads[k % 16]))
+            self.send_cycle(k, t)
             for msg in (self.extra(t) if self.extra is not None else ()):
                 self.bus.send(msg)
 

@@ -207,9 +207,7 @@ def test_recv_raising_in_the_notifier_thread_is_caught_and_the_reader_restarted(
         while time.monotonic() - t0 < until_s:
             k += 1
             await clock.sleep_until(t0 + k * PERIOD_S)
-            for frame, payloads in ecu.payloads.items():
-                ecu_bus.send(can.Message(arbitration_id=ecu.ids[frame], is_extended_id=False,
-                                         data=payloads[k % 16]))
+            ecu.send_cycle(k)
             while ecu_bus.recv(0) is not None:
                 pass
         service.request_stop()

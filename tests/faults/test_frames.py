@@ -19,31 +19,13 @@ from hypothesis import strategies as st
 
 import fault_table as table
 from fault_rig import CCU_1, CCU_2, PERIOD_S, STEADY, ccu_field, episode, run_service
-from ecu_helpers import CLUTCHD_DBC, REPO, Ecu
+from ecu_helpers import CLUTCHD_DBC, REPO, Ecu, ManualClock
 from clutchd.bus.codec import EXTENDED_FLAG, load_database
 from clutchd.bus.dbcmap import InputMap, InputsMapping, MappingConfig, compile_plan
 from clutchd.bus.loopback import LoopbackBus
 from clutchd.bus.parser import InputParser
 from clutchd.core.types import INPUT_SIGNAL_NAMES, OUTPUT_SIGNAL_NAMES, CTRL_FALLBACK, CTRL_TORQUE
 from clutchd.service import FAULT_FLAG_BUS, FAULT_FLAG_DATA, Service
-
-
-class ManualClock:
-    """A clock the test sets; nothing sleeps on it (ticks are called directly)."""
-
-    real_time = False
-
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def now(self) -> float:
-        return self.t
-
-    def frame_time(self, stamp_s: float) -> float:
-        return self.t
-
-    async def sleep_until(self, t_s: float) -> None:  # pragma: no cover - never awaited here
-        self.t = t_s
 
 
 def _direct_service(cfg, plan, channel):

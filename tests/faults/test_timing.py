@@ -73,9 +73,7 @@ def test_cpu_hog_and_blocked_loop_skip_ticks_withhold_the_watchdog_and_resume_wi
                 (len(stalls) == 2 and fed_after(stalls[1])) or time.monotonic() - t0 > 60):
             k += 1
             await clock.sleep_until(t0 + k * PERIOD_S)
-            for frame, payloads in ecu.payloads.items():
-                ecu_bus.send(can.Message(arbitration_id=ecu.ids[frame], is_extended_id=False,
-                                         data=payloads[k % 16]))
+            ecu.send_cycle(k)
         service.request_stop()
 
     async def main():

@@ -9,7 +9,7 @@ import math
 import can
 import pytest
 
-from ecu_helpers import Ecu, reference_crc8_j1850
+from ecu_helpers import STEADY, Ecu, reference_crc8_j1850
 from clutchd import config as config_mod
 from clutchd.bus.codec import load_database
 from clutchd.clock import MonotonicClock, SimClock
@@ -18,15 +18,6 @@ from clutchd.service import Service
 
 _channel = itertools.count()
 
-# A steady slip engagement at idle, as the ECUs would report it.
-STEADY = {
-    "EMS_1": {"EngSpeed": 800.0, "EngTorqueNom": 40.0, "EngAirFlow": 12.0},
-    "MCU_1": {"MotSpeed": 0.0, "MotTorque": 0.0},
-    "TCU_1": {"TransInSpeed": 0.0, "GearActual": 0, "ShiftActive": 0},
-    "ESC_1": {"WheelSpeed": 0.0},
-    "ECA_1": {"PistonPos": 6.0, "PistonPress": 2.0, "OilTemp": 60},
-    "HCU_1": {"ClutchTorqueReq": 40.0, "ClutchModeReq": 1},
-}
 
 
 @pytest.fixture(scope="module")
