@@ -13,6 +13,7 @@ import subprocess
 import can
 import numpy as np
 import pytest
+from clutchd.bus.parser import ValidityParams
 
 import vcan_hil
 
@@ -24,10 +25,13 @@ PERIOD_S = 0.01
 ROWS_MIN_FRACTION = 0.99
 # after the vehicle's first frames the daemon's inputs are all fresh within a few ticks
 FRESH_AFTER_S = 0.1
-# Share of the vehicle's ticks with a known estimate (applied pressure): unknown only while EMS_1
-# (CCU_1) is stale, i.e. the vehicle (clutchd) stalled longer than the frame timeout, 10
-# periods; 99.3-100 % in the VM.
-KNOWN_MIN_FRACTION = 0.99
+# A value is known exactly at the ticks where its frame (EMS_1 for the estimate, CCU_1 for the
+# applied pressure) is fresh in the log: the last one before the tick at most the timeout
+# (validity.timeout_periods x its cycle) old. Ticks within a period of that edge are not judged.
+EDGE_MARGIN_S = PERIOD_S
+# How often a stall of the loaded VM (vehicle or clutchd) may leave a frame stale: 0-1.6 % of the
+# vehicle's ticks seen; a share above this means the session did not test much.
+FRESH_MIN_FRACTION = 0.9
 
 
 def replay(log, out_dir):
@@ -47,6 +51,29 @@ def numbers(column):
     return np.array([float(v) if v else math.nan for v in column])
 
 
+def freshness(stamps, t, timeout_s):
+    """(surely fresh, surely stale) masks over ticks ``t``: the age of the last frame stamped
+    before each tick (a frame at a tick's instant is the next tick's) against ``timeout_s``."""
+    idx = np.searchsorted(stamps, t, side="left") - 1
+    age = np.where(idx >= 0, t - stamps[np.maximum(idx, 0)], np.inf)
+    return age <= timeout_s - EDGE_MARGIN_S, age > timeout_s + EDGE_MARGIN_S
+
+
+def assert_known_where_fresh(name, values, stamps, t, vehicle, frame, unknown_where_stale):
+    """``values`` known at every tick of the vehicle where ``frame``'s log stamps are fresh (and
+    unknown where they are stale if ``unknown_where_stale``)."""
+    message = vcan_hil.database().get_message_by_name(frame)
+    timeout_s = ValidityParams().timeout_periods * message.cycle_time / 1000.0
+    fresh, stale = freshness(stamps, t, timeout_s)
+    fresh, stale = fresh & vehicle, stale & vehicle
+    known = np.isfinite(values)
+    print(f"{name}: {frame} fresh in {fresh.sum()} of {vehicle.sum()} vehicle ticks, stale in "
+          f"{stale.sum()}; known in {known[fresh].mean():.2%} of the fresh, {known[stale].mean() if stale.any() else 0:.2%} of the stale")
+    assert fresh.sum() >= FRESH_MIN_FRACTION * vehicle.sum()
+    assert known[fresh].all(), f"{name} unknown at fresh ticks t = {t[fresh & ~known][:5]}"
+    assert not (unknown_where_stale and known[stale].any()), f"{name} known at stale ticks t = {t[stale & known][:5]}"
+
+
 def test_clutchd_replay_reads_a_candump_log_of_a_live_session(hil_baseline, tmp_path):
     log = hil_baseline.candump_log
     frames = vcan_hil.read_log(log)
@@ -63,16 +90,19 @@ def test_clutchd_replay_reads_a_candump_log_of_a_live_session(hil_baseline, tmp_
     # every value written is a finite number: empty means unknown, never nan or inf
     for name, column in table.items():
         assert all(math.isfinite(float(v)) for v in column if v), name
-    # while the vehicle ran the estimate is known (it is empty where EMS_1 is stale: a stall
-    # of the vehicle longer than the frame timeout, 10 periods), and slip engagements were seen
+    # while the vehicle ran the estimate is known, but where EMS_1 is stale (a stall of the
+    # vehicle longer than the frame timeout), and slip engagements were seen
     t_log = numbers(table["t"]) + t0_s
     ems_s = frames[vcan_hil.INPUT_IDS[0]][0]
     vehicle = (t_log > ems_s[0] + FRESH_AFTER_S) & (t_log < ems_s[-1])
-    print(f"estimate known in {np.isfinite(est[vehicle]).mean():.2%} of the vehicle's ticks")
-    assert np.isfinite(est[vehicle]).mean() >= KNOWN_MIN_FRACTION
+    assert_known_where_fresh("estimate", est, ems_s, t_log, vehicle, "EMS_1",
+                             unknown_where_stale=True)
     assert slipping.any()
-    # the live clutchd's CCU_1 is in the log: its target pressure is the applied one
-    assert np.isfinite(applied[vehicle]).mean() >= KNOWN_MIN_FRACTION
+    # the live clutchd's CCU_1 is in the log: its target pressure is the applied one (where it is
+    # stale, replay's own command is: the vehicle then acts on the last one it received)
+    ccu1_s = frames[vcan_hil.database().get_message_by_name("CCU_1").frame_id][0]
+    assert_known_where_fresh("applied pressure", applied, ccu1_s, t_log, vehicle, "CCU_1",
+                             unknown_where_stale=False)
 
 
 # canplayer session: the first 3 engagements of the vehicle's record (4 s lead + 3 x 8 s)
