@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, Callable
 
 from clutchd.bus.codec import EXTENDED_FLAG
 from clutchd.bus.dbcmap import INPUTS, REQUEST_INPUTS, Plan, RxFrame
@@ -64,6 +65,8 @@ STANDARD_ID_MASK = 0x7FF
 # successor) give no slope: the gain ahead/span stays <= horizon / (this x period).
 EXTRAPOLATE_MIN_SPAN_PERIODS = 0.5
 EXTENDED_ID_MASK = 0x1FFFFFFF
+# the input whose plausibility the parser checks (``_plausible_request``)
+REQUEST_ATTR = "clutch_torque_req_nm"
 
 
 @dataclass(frozen=True)
@@ -95,7 +98,7 @@ class _FrameState:
     """Latest values and health of one received frame."""
 
     __slots__ = ("frame", "length", "decode", "protection", "counter_index", "crc_index", "checked",
-                 "timeout_s", "values", "t_last_s", "last_counter", "bucket", "valid", "usable",
+                 "timeout_s", "values", "t_last_s", "last_counter", "bucket", "valid",
                  "extrapolated", "horizon_s", "min_span_s", "sampled", "x_last", "x_prev", "t_seen_s", "t_prev_s",
                  *COUNTER_NAMES)
 
@@ -113,7 +116,6 @@ class _FrameState:
         self.last_counter = NO_COUNTER
         self.bucket = 0
         self.valid = True
-        self.usable = False
         # sampling at the tick (``_sample_at_tick``): codec indices of the continuous signals,
         # how far they may be extrapolated, the values the tick reads, the last two frames'
         # values of the continuous signals and their times
@@ -136,8 +138,8 @@ def _fresh(state: _FrameState, t_s: float) -> bool:
     return t_s - state.t_last_s <= state.timeout_s
 
 
-def _sample_at_tick(state: _FrameState, t_s: float) -> None:
-    """``state.sampled`` = the latest values, the continuous ones moved to the tick ``t_s``.
+def _sample_at_tick(state: _FrameState, t_s: float) -> list[float]:
+    """``state.sampled`` = the latest values, the continuous ones moved to the tick ``t_s``; returned.
 
     A new frame is one whose ``t_last_s`` differs from the one seen at the previous tick;
     the frame seen then becomes the previous one (t_0, x_0), the new one (t_1, x_1), and
@@ -165,7 +167,7 @@ def _sample_at_tick(state: _FrameState, t_s: float) -> None:
     span_s = t_last_s - state.t_prev_s
     ahead_s = min(t_s - t_last_s, state.horizon_s)
     if not (state.min_span_s <= span_s <= state.timeout_s and span_s > 0.0 and ahead_s > 0.0):
-        return
+        return sampled
     gain = ahead_s / span_s
     for i in state.extrapolated:
         x_0 = x_prev[i]
@@ -173,6 +175,7 @@ def _sample_at_tick(state: _FrameState, t_s: float) -> None:
             x_1 = x_last[i]
             # x(t) = x_1 + (x_1 - x_0) (t - t_1) / (t_1 - t_0)
             sampled[i] = x_1 + (x_1 - x_0) * gain
+    return sampled
 
 
 def _range_failed(state: _FrameState, values: list[float]) -> bool:
@@ -197,16 +200,8 @@ class InputParser:
         self._validity = validity
         self._frames = tuple(_FrameState(f, validity) for f in plan.rx_frames)
         self._by_key = {f.frame.key: f for f in self._frames}
-        self._routes = tuple(
-            (r.attr, tuple((self._frames[i], j) for i, j in r.sources), r.factor, r.offset)
-            for r in plan.inputs)
-        self._unmapped_attrs = tuple(INPUTS[name][0] for name in plan.unmapped_inputs)
-        required = [r for r in plan.inputs if r.required]
-        self._measurement_attrs = tuple(r.attr for r in required if not r.request)
-        self._request_attrs = tuple(r.attr for r in required if r.request)
-        unmapped = set(plan.unmapped_required)
-        self._measurements_possible = not (unmapped - set(REQUEST_INPUTS))
-        self._request_possible = not (unmapped & set(REQUEST_INPUTS))
+        # snapshot(t_s, inp): generated for this plan (``_compile_snapshot``)
+        self.snapshot = self._compile_snapshot(plan)
         self.unknown_id = 0
         self.malformed = 0
         rx_keys = set(self._by_key)
@@ -283,35 +278,50 @@ class InputParser:
 
     # ------------------------------------------------------------ per tick
 
-    def snapshot(self, t_s: float, inp: TickInputs) -> None:
-        """Fill ``inp`` (in place) with the inputs at ``t_s``: SI values or NaN, validity flags."""
-        for state in self._frames:
-            state.usable = state.valid and _fresh(state, t_s)
-            if state.extrapolated:
-                _sample_at_tick(state, t_s)
-            else:
-                state.sampled = state.values
-        for attr, sources, factor, offset in self._routes:
-            if len(sources) == 1:
-                state, i = sources[0]
-                bus_value = state.sampled[i] if state.usable else NAN
-            else:
-                # combine "mean"; NaN if any source is missing
-                total = 0.0
-                for state, i in sources:
-                    total += state.sampled[i] if state.usable else NAN
-                bus_value = total / len(sources)
-            # internal = factor * bus + offset (dbcmap: unit on the bus -> internal unit)
-            setattr(inp, attr, factor * bus_value + offset)
-        for attr in self._unmapped_attrs:
-            setattr(inp, attr, NAN)
-        inp.clutch_torque_req_nm = self._plausible_request(t_s, inp.clutch_torque_req_nm)
-        inp.t_s = t_s
-        isfinite = math.isfinite
-        inp.measurements_valid = self._measurements_possible and all(
-            isfinite(getattr(inp, a)) for a in self._measurement_attrs)
-        inp.request_valid = self._request_possible and all(
-            isfinite(getattr(inp, a)) for a in self._request_attrs)
+    def _compile_snapshot(self, plan: Plan) -> Callable[[float, TickInputs], None]:
+        """``snapshot(t_s, inp)``: fill ``inp`` (in place) with the inputs at ``t_s``, SI values
+        or NaN, and the validity flags; generated as straight-line code for ``plan``.
+
+        Per frame: usable = valid and fresh (``_fresh``), its values sampled at the tick
+        (``_sample_at_tick``) if it has continuous signals. Per input: internal = factor *
+        bus + offset (dbcmap: unit on the bus -> internal unit), the bus value NaN where its
+        frame is not usable, a "mean" of several sources NaN if any is missing. Then the
+        request's plausibility, and the flags: every required measurement (request) input
+        finite, and none of them unmapped.
+        """
+        namespace: dict[str, Any] = {"NAN": NAN, "isfinite": math.isfinite, "sample": _sample_at_tick,
+                                     "plausible": self._plausible_request}
+        lines = ["def snapshot(t_s, inp):"]
+        used = {i for r in plan.inputs for i, _ in r.sources}
+        for k, state in enumerate(self._frames):
+            if state.extrapolated or k in used:
+                namespace[f"f{k}"] = state
+                lines.append(f"    u{k} = f{k}.valid and t_s - f{k}.t_last_s <= f{k}.timeout_s")
+                lines.append(f"    v{k} = sample(f{k}, t_s)" if state.extrapolated else f"    v{k} = f{k}.values")
+        local: dict[str, str] = {}
+        for n, route in enumerate(plan.inputs):
+            terms = [f"(v{i}[{j}] if u{i} else NAN)" for i, j in route.sources]
+            bus = terms[0] if len(terms) == 1 else f"(0.0 + {' + '.join(terms)}) / {len(terms)}"
+            namespace[f"k{n}"], namespace[f"c{n}"] = route.factor, route.offset
+            local[route.attr] = f"x{n}"
+            lines.append(f"    x{n} = k{n} * {bus} + c{n}")
+            if route.attr != REQUEST_ATTR:   # stored after its plausibility check below
+                lines.append(f"    inp.{route.attr} = x{n}")
+        for name in plan.unmapped_inputs:
+            attr = INPUTS[name][0]
+            local[attr] = "NAN"
+            lines.append(f"    inp.{attr} = NAN")
+        lines.append(f"    xr = inp.{REQUEST_ATTR} = plausible(t_s, {local.get(REQUEST_ATTR, 'NAN')})")
+        local[REQUEST_ATTR] = "xr"
+        lines.append("    inp.t_s = t_s")
+        required = [r for r in plan.inputs if r.required]
+        unmapped = set(plan.unmapped_required)
+        for flag, routes, possible in (
+                ("measurements_valid", [r for r in required if not r.request], not (unmapped - set(REQUEST_INPUTS))),
+                ("request_valid", [r for r in required if r.request], not (unmapped & set(REQUEST_INPUTS)))):
+            lines.append(f"    inp.{flag} = {' and '.join([repr(possible)] + [f'isfinite({local[r.attr]})' for r in routes])}")
+        exec(compile("\n".join(lines) + "\n", "<InputParser.snapshot>", "exec"), namespace)
+        return namespace["snapshot"]  # type: ignore[no-any-return]
 
     def _plausible_request(self, t_s: float, req_nm: float) -> float:
         """The torque request clamped to its range and its rise rate (module doc)."""
