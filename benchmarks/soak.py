@@ -196,6 +196,31 @@ def run_once(cfg, plan, scenario, learned, schedule, duration_s: float, watch_fa
     return service, injector, watch, overruns
 
 
+def rx_queue_goal(cfg, plan) -> int:
+    """Frames clutchd's receive queue may hold (``RX_QUEUE_GOAL_PERIODS``)."""
+    frames_per_s = sum(1.0 / f.cycle_time_s for f in plan.rx_frames)
+    return round(RX_QUEUE_GOAL_PERIODS * frames_per_s * cfg.supervision.reopen_after_s)
+
+
+def run_problems(cfg, duration_s: float, service, injector, watch) -> list[str]:
+    """What went wrong in one run: missing ticks, a command or learned value out of bounds,
+    a fault episode not recovered from, stale frames sent after a bus-off."""
+    problems = []
+    n_expected = round(duration_s / cfg.loop.period_s)
+    if abs(watch.ticks - n_expected) > 2:
+        problems.append(f"{watch.ticks} ticks, expected {n_expected}")
+    problems += watch.problems[:3]
+    learned = service.controller.learned_state()
+    if learned.problem(cfg.control) is not None:
+        problems.append(learned.problem(cfg.control))
+    link = service.link
+    if link.faults != link.recoveries or link.state != "up":
+        problems.append(f"{link.faults} fault episodes, {link.recoveries} recovered, link {link.state}")
+    if injector.effects["tx_released_stale"]:
+        problems.append(f"{injector.effects['tx_released_stale']} stale frames sent at a bus-off restart")
+    return problems
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=1.0, help="simulated hours (default 1)")
@@ -208,8 +233,7 @@ def main() -> int:
     cfg = config_mod.load()
     plan, _ = config_mod.compile(cfg)
     t_bounds, l_bounds = cfg.control.tptm, cfg.control.netorque
-    frames_per_s = sum(1.0 / f.cycle_time_s for f in plan.rx_frames)
-    rx_queue_goal = round(RX_QUEUE_GOAL_PERIODS * frames_per_s * cfg.supervision.reopen_after_s)
+    queue_goal = rx_queue_goal(cfg, plan)
     scenarios = [load_scenario(name) for name in SCENARIOS]
     rng = random.Random(args.seed)
     slopes_kb_h: list[float] = []
@@ -238,19 +262,8 @@ def main() -> int:
             trace.stop()
             slopes_kb_h.append(trace.slope_kb_h())
         link = service.link
-        n_expected = round(duration_s / cfg.loop.period_s)
-        if abs(watch.ticks - n_expected) > 2:
-            problems.append(f"run {run_no}: {watch.ticks} ticks, expected {n_expected}")
-        problems += [f"run {run_no}: {p}" for p in watch.problems[:3]]
+        problems += [f"run {run_no}: {p}" for p in run_problems(cfg, duration_s, service, injector, watch)]
         learned = memory[scenario.name] = service.controller.learned_state()
-        if learned.problem(cfg.control) is not None:
-            problems.append(f"run {run_no}: {learned.problem(cfg.control)}")
-        if link.faults != link.recoveries or link.state != "up":
-            problems.append(f"run {run_no}: {link.faults} fault episodes, {link.recoveries} recovered, "
-                            f"link {link.state}")
-        if injector.effects["tx_released_stale"]:
-            problems.append(f"run {run_no}: {injector.effects['tx_released_stale']} stale frames sent "
-                            f"at a bus-off restart")
         for name in extremes:
             extremes[name] = [min(extremes[name][0], watch.extremes[name][0]),
                               max(extremes[name][1], watch.extremes[name][1])]
@@ -292,7 +305,7 @@ def main() -> int:
           f"[{t_bounds.alpha_min}, {t_bounds.alpha_max}], beta {extremes['beta'][0]:+.3f}..{extremes['beta'][1]:+.3f} "
           f"[{t_bounds.beta_min_bar}, {t_bounds.beta_max_bar}] bar, l {extremes['l'][0]:.3f}..{extremes['l'][1]:.3f} "
           f"[{l_bounds.l_min}, {l_bounds.l_max}]")
-    print(f"  queues: clutchd's receive queue max {max_rx_queue} frames (goal <= {rx_queue_goal}), "
+    print(f"  queues: clutchd's receive queue max {max_rx_queue} frames (goal <= {queue_goal}), "
           f"bus-off TX queue max {max_tx_queue} (frames sent stale: 0 is checked), overruns {overruns} (goal 0)")
     slopes = ", ".join(f"{v:+.1f}" for v in slopes_kb_h)
     print(f"  memory slope, clutchd's modules (tracemalloc, {len(slopes_kb_h)} windows of "
@@ -303,7 +316,7 @@ def main() -> int:
           f"{objects_slope:+.0f} /h (goal <= {OBJECTS_SLOPE_MAX_H:g})")
     print(f"  small-object blocks between runs: {', '.join(str(n) for n in between_blocks)}; slope "
           f"{blocks_slope:+.0f} /h (goal <= {BLOCKS_SLOPE_MAX_H:g})")
-    if max_rx_queue > rx_queue_goal or overruns:
+    if max_rx_queue > queue_goal or overruns:
         problems.append("a queue grew")
     if not daemon_slope <= DAEMON_SLOPE_MAX_KB_H:
         problems.append("clutchd's memory grows within the runs")

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 # README order
 ORDER = ("down", "bus_off", "enobufs", "recv_raise", "recv_raise_notifier", "dead", "other_sender",
-         "bad_frames", "request", "late_tick", "sigstop", "kill9_save", "bad_state_file")
+         "bad_frames", "request", "late_tick", "sigstop", "kill9_save", "bad_state_file", "soak")
 
 
 @dataclass

@@ -1,0 +1,57 @@
+"""The soak's first run in the suite: random bus faults of every kind into a running clutchd.
+
+``benchmarks/soak.py --hours 24`` runs 24 simulated hours of these (memory slopes need the
+hours); here its first run, same seed and checks: one idle-slip scenario (400 s simulated),
+clutchd's bus a FaultyBus injecting faults at random instants.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import random
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+import fault_table as table
+from clutchd.bus import faulty
+from clutchd.sim.scenario import load_scenario
+
+pytestmark = pytest.mark.slow
+
+SOAK = Path(__file__).resolve().parents[2] / "benchmarks" / "soak.py"
+SEED = 1                   # soak.py's default: this is its run 0
+FAULTS_MIN = 5             # the run must test something (seed 1 injects 16)
+
+
+def _soak_module():
+    spec = importlib.util.spec_from_file_location("clutchd_soak", SOAK)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_random_faults_for_400_s_leave_clutchd_in_control(cfg, plan):
+    soak = _soak_module()
+    scenario = load_scenario(soak.SCENARIOS[0])
+    schedule = soak.fault_schedule(random.Random(SEED), scenario.duration_s)
+    service, injector, watch, overruns = soak.run_once(
+        cfg, plan, scenario, None, schedule, scenario.duration_s, lambda inj: soak.Watch(cfg, inj, None))
+    injected = Counter(injector.injected)
+    link = service.link
+    print(f"\nsoak run 0: {sum(injected.values())} faults ({dict(sorted(injected.items()))}), "
+          f"{link.faults} episodes, {link.recoveries} recovered; {watch.ticks} ticks; receive queue "
+          f"max {watch.max_rx_queue} (goal {soak.rx_queue_goal(cfg, plan)}), bus-off TX queue max "
+          f"{watch.max_tx_queue}, overruns {overruns}")
+    assert sum(injected.values()) >= FAULTS_MIN
+    assert set(injected) <= set(faulty.FAULT_KINDS)
+    # every tick ran, every command within the gate, alpha/beta/l within bounds at every tick,
+    # every fault episode recovered, nothing stale sent at a bus-off restart
+    assert soak.run_problems(cfg, scenario.duration_s, service, injector, watch) == []
+    assert watch.max_rx_queue <= soak.rx_queue_goal(cfg, plan) and overruns == 0
+    table.record("soak", table.Row(
+        f"random faults of every kind (soak run 0: {scenario.name}, {scenario.duration_s:.0f} s)",
+        sum(injected.values()), sum(injected.values()),   # asserted above: every episode recovered
+        "-", "all episodes ended up", f"faults={link.faults}, recoveries={link.recoveries}; "
+        f"receive queue max {watch.max_rx_queue} frames; overruns 0"))
