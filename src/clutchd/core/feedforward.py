@@ -124,6 +124,7 @@ class Feedforward:
         change = -down if -down > change else change
         p_t = previous + (up if up < change else change)
         self.p_bar = p_t
-        self.current_ma = self.current_for_pressure(p_t)
+        if p_t != previous:     # c_t is a function of p_t alone (W39)
+            self.current_ma = self.current_for_pressure(p_t)
         self.ctrl_mode = mode
         return p_t

@@ -405,12 +405,22 @@ class NetTorqueEstimator:
         shift = inp.shift_active
         d_a = inp.piston_pos_mm
 
-        l_used = self.torque_constant
+        l_used = self.l_avg if self._use_avg else self.l_hat   # torque_constant
         self.est_eng_torque_nm = l_used * T_e_nom if math.isfinite(T_e_nom) else math.nan
 
-        valid = self._sample_valid(inp.measurements_valid, w_e, w_m, w_t, w_w, T_m, T_e_nom,
-                                   gear_raw, shift, d_a)
-        if valid:
+        # sample checks: the shell says valid, finite, in range, no impossible speed step
+        # (abs() of NaN compares False, so "abs(x) <= max" also rejects NaN)
+        vmax = p.speed_abs_max_rad_s
+        tmax = p.torque_abs_max_nm
+        step_max = self._speed_step_max
+        if (inp.measurements_valid and math.isfinite(gear_raw) and math.isfinite(shift)
+                and (math.isfinite(d_a) or not self._need_piston)
+                and abs(w_e) <= vmax and abs(w_m) <= vmax and abs(w_t) <= vmax and abs(w_w) <= vmax
+                and abs(T_m) <= tmax and abs(T_e_nom) <= tmax
+                and (self._valid_ticks == 0
+                     or (abs(w_e - self._prev_w_e) <= step_max and abs(w_m - self._prev_w_m) <= step_max
+                         and abs(w_t - self._prev_w_t) <= step_max and abs(w_w - self._prev_w_w) <= step_max))):
+            valid = True
             # w_s = (1 - k_m) w_t + k_m w_m: one shaft, two sensors (module doc)
             w_s = w_t + p.w_m_weight * (w_m - w_t)
             if self._valid_ticks == 0:
@@ -434,6 +444,7 @@ class NetTorqueEstimator:
             self._prev_w_w = w_w
             gear = self._table_gear(gear_raw, shift)
         else:
+            valid = False
             self._valid_ticks = 0
             gear = 0
         if gear != 0 and gear == self._gear_prev:
@@ -468,32 +479,6 @@ class NetTorqueEstimator:
         return l_used
 
     # ------------------------------------------------------------- samples
-    def _sample_valid(self, meas_valid: bool, w_e: float, w_m: float, w_t: float, w_w: float,
-                      T_m: float, T_e_nom: float, gear_raw: float, shift: float,
-                      d_a: float) -> bool:
-        """Finite, in range, no impossible speed step, and the shell says valid."""
-        p = self.params
-        if not meas_valid:
-            return False
-        if not (math.isfinite(gear_raw) and math.isfinite(shift)):
-            return False
-        if self._need_piston and not math.isfinite(d_a):
-            return False
-        vmax = p.speed_abs_max_rad_s
-        # abs() of NaN compares False, so "not (x <= max)" also rejects NaN.
-        if not (abs(w_e) <= vmax and abs(w_m) <= vmax and abs(w_t) <= vmax and abs(w_w) <= vmax):
-            return False
-        tmax = p.torque_abs_max_nm
-        if not (abs(T_m) <= tmax and abs(T_e_nom) <= tmax):
-            return False
-        if self._valid_ticks > 0:
-            step_max = self._speed_step_max
-            if (abs(w_e - self._prev_w_e) > step_max or abs(w_m - self._prev_w_m) > step_max
-                    or abs(w_t - self._prev_w_t) > step_max
-                    or abs(w_w - self._prev_w_w) > step_max):
-                return False
-        return True
-
     def _table_gear(self, gear_raw: float, shift: float) -> int:
         """The locked table gear 1..n, or 0 (neutral, between gears, shifting, unknown)."""
         if shift >= 0.5:

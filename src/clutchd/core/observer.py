@@ -127,13 +127,16 @@ class ClutchTorqueObserver:
     """
 
     __slots__ = ("params", "dt_s", "coeffs", "w_e_hat_rad_s", "t_ec_hat_nm", "settled",
-                 "_gap_ticks", "_since_start_ticks", "_reinit_ticks", "_settle_ticks", "_initialised", "_offset")
+                 "_gap_ticks", "_since_start_ticks", "_reinit_ticks", "_settle_ticks", "_initialised", "_offset",
+                 "_speed_max", "_torque_max")
 
     def __init__(self, params: ObserverParams, j_e_kgm2: float, dt_s: float) -> None:
         self.params = params
         self.dt_s = dt_s
         self.coeffs = ObserverCoefficients.compute(params.w0_rad_s, j_e_kgm2, dt_s)
         self._offset = self.coeffs.speed_offset_per_nm()
+        self._speed_max = params.speed_abs_max_rad_s
+        self._torque_max = params.torque_abs_max_nm
         self.w_e_hat_rad_s = 0.0
         self.t_ec_hat_nm = 0.0
         self.settled = False
@@ -145,9 +148,8 @@ class ClutchTorqueObserver:
 
     def step(self, t_e_nm: float, w_e_rad_s: float, valid: bool) -> float:
         """One tick of W8-W9 (exact ZOH); returns T_ec_hat in Nm."""
-        p = self.params
         # abs() of NaN compares False, so one test rejects NaN, inf and implausible values
-        if not (valid and abs(w_e_rad_s) <= p.speed_abs_max_rad_s and abs(t_e_nm) <= p.torque_abs_max_nm):
+        if not (valid and abs(w_e_rad_s) <= self._speed_max and abs(t_e_nm) <= self._torque_max):
             self._gap_ticks += 1
             self.settled = False
             return self.t_ec_hat_nm

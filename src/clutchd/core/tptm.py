@@ -163,6 +163,16 @@ class MonotoneMap:
             return 0.0
         return self.slope[i if i <= self._last else self._last]
 
+    def value_and_slope(self, x: float) -> tuple[float, float]:
+        """``(value(x), derivative(x))`` from one segment search."""
+        i = bisect_right(self.x, x) - 1
+        if i < 0:
+            return self.y_floor, 0.0
+        if i > self._last:
+            i = self._last
+        slope = self.slope[i]
+        return self.y[i] + slope * (x - self.x[i]), slope
+
     def inverse(self, y: float) -> float:
         if not y > self.y_floor:
             return self.x_floor
@@ -259,6 +269,13 @@ class TptmParams:
         require(all(0.0 <= h < 2.0 for h in self.actuator_play_bar), "actuator_play_bar: widths must be in [0, 2) bar")
 
 
+def clip(x: float, lo: float, hi: float) -> float:
+    """``min(max(x, lo), hi)``, the same value bit for bit (a NaN passes through), at a fraction of
+    the builtins' call cost (the adapters clip several values per tick)."""
+    x = lo if lo > x else x
+    return hi if hi < x else x
+
+
 def interpolate_clamped(x_table: tuple[float, ...], y_table: tuple[float, ...], x: float) -> float:
     """Piecewise-linear y(x) through the table, held at the end values outside it."""
     if x <= x_table[0]:
@@ -288,7 +305,8 @@ class ActuatorModel:
     keeps the last width, before the first one the narrowest of the table.
     """
 
-    __slots__ = ("_ring", "_index", "_a", "_b", "_play_temp", "_play_width", "_half_bar", "_valve_bar", "p_bar")
+    __slots__ = ("_ring", "_index", "_a", "_b", "_play_temp", "_play_width", "_oil_temp_degc", "_half_bar",
+                 "_valve_bar", "p_bar")
 
     def __init__(self, delay_s: float, lag_s: float, play_temp_degc: tuple[float, ...],
                  play_bar: tuple[float, ...], dt_s: float) -> None:
@@ -302,6 +320,7 @@ class ActuatorModel:
             self._a, self._b = 0.0, 1.0
         self._play_temp = play_temp_degc
         self._play_width = play_bar
+        self._oil_temp_degc = math.nan     # the temperature _half_bar was looked up for
         self._half_bar = 0.5 * min(play_bar)
         self._valve_bar = -self._half_bar    # p_v + h/2 = 0: released
         self.p_bar = 0.0
@@ -314,16 +333,19 @@ class ActuatorModel:
             self._index = (self._index + 1) % len(ring)
         else:
             delayed = p_t_bar
-        if math.isfinite(oil_temp_degc):
+        # h(theta_oil), looked up again only when the temperature changes (a missing one keeps the last)
+        if oil_temp_degc != self._oil_temp_degc and math.isfinite(oil_temp_degc):
+            self._oil_temp_degc = oil_temp_degc
             self._half_bar = 0.5 * interpolate_clamped(self._play_temp, self._play_width, oil_temp_degc)
         # play: p_v is dragged along only beyond +-h/2
         half = self._half_bar
-        if delayed - self._valve_bar > half:
-            self._valve_bar = delayed - half
-        elif self._valve_bar - delayed > half:
-            self._valve_bar = delayed + half
-        self.p_bar = self._a * self.p_bar + self._b * (self._valve_bar + half)
-        return self.p_bar
+        valve = self._valve_bar
+        if delayed - valve > half:
+            valve = self._valve_bar = delayed - half
+        elif valve - delayed > half:
+            valve = self._valve_bar = delayed + half
+        p_a = self.p_bar = self._a * self.p_bar + self._b * (valve + half)
+        return p_a
 
 
 class IndependentAdapter:
@@ -363,11 +385,10 @@ class IndependentAdapter:
 
     def step(self, p_a_bar: float, torque_nm: float, data_ok: bool) -> bool:
         """One tick; returns True if alpha or the band averages were updated."""
-        fn = self.fn
-        z = p_a_bar - self.beta
+        f_z, df_z = self.fn.value_and_slope(p_a_bar - self.beta)
         # aligned regressor phi = F[f_n(p_a - beta_hat)] (W29) and its slope F[f_n'(p_a - beta_hat)]
-        phi = self._f_value.step(fn.value(z))
-        slope = self._f_slope.step(fn.derivative(z))
+        phi = self._f_value.step(f_z)
+        slope = self._f_slope.step(df_z)
         self.phi_nm = phi
         self.phi_slope_nm_per_bar = slope
         if not data_ok:
@@ -377,7 +398,7 @@ class IndependentAdapter:
         alpha = self.alpha
         model_nm = alpha * phi
         # W30-W31: eps = alpha_hat f_n(p_t - beta_hat) - T_ec_hat, clipped (outliers) for both laws
-        eps = min(max(model_nm - torque_nm, -p.eps_max_nm), p.eps_max_nm)
+        eps = clip(model_nm - torque_nm, -p.eps_max_nm, p.eps_max_nm)
         self.eps_nm = eps
         if p.band_lo_nm < model_nm < p.band_hi_nm and slope > 0.0:
             # W25 on the model torque (noise-free), W26 running means in pressure units
@@ -391,7 +412,7 @@ class IndependentAdapter:
             # W32 corrected: d(alpha_hat) = -gamma dt eps phi / (1 + phi^2/mu), projected on the bounds
             weight = phi * phi / (1.0 + phi * phi / p.mu_nm2)
             alpha -= p.gamma * self.dt_s * eps * weight / phi
-            self.alpha = min(max(alpha, self.alpha_min), self.alpha_max)
+            self.alpha = clip(alpha, self.alpha_min, self.alpha_max)
             # rho = weighted mean of F[f_n'] / phi, with the gradient's own weights
             self._w_sum += weight
             self._rho_bar += weight / self._w_sum * (slope / phi - self._rho_bar)
@@ -408,7 +429,7 @@ class IndependentAdapter:
             kappa = 1.0 - math.exp(-p.gamma * self.dt_s * self._w_sum)
             # loop gain between the alpha law and W28, capped (c -> 1: alpha and beta not separable)
             # (u for v: equal at the solution, and noise-free, so 1/(1 - c) adds no noise bias)
-            c = min(max(kappa * self._rho_bar * self._u_bar, 0.0), p.coupling_max)
+            c = clip(kappa * self._rho_bar * self._u_bar, 0.0, p.coupling_max)
             # W26 result: the x-intercept this engagement sees, d_beta = g / (1 - c)
             delta = self.lambda_n + self.beta + g / (1.0 - c)
             m = min(self.m_lambda, p.lambda_avg_max_n)
@@ -416,10 +437,10 @@ class IndependentAdapter:
             lam = m / (m + 1) * self.lambda_bar + delta / (m + 1)
             self.m_lambda = min(m + 1, p.lambda_avg_max_n)
             # W28: beta_hat = lambda_hat - lambda_n, projected on its bounds
-            beta = min(max(lam - self.lambda_n, self.beta_min), self.beta_max)
+            beta = clip(lam - self.lambda_n, self.beta_min, self.beta_max)
             # alpha_hat consistent with the new beta_hat, projected on its bounds
             alpha *= 1.0 + kappa * self._rho_bar * (beta - self.beta)
-            self.alpha = min(max(alpha, self.alpha_min), self.alpha_max)
+            self.alpha = clip(alpha, self.alpha_min, self.alpha_max)
             self.beta = beta
             self.lambda_bar = self.lambda_n + beta
             self.delta_bar = delta
@@ -458,11 +479,10 @@ class RlsAdapter:
 
     def step(self, p_a_bar: float, torque_nm: float, data_ok: bool) -> bool:
         """One tick; returns True if x was updated."""
-        fn = self.fn
-        z = p_a_bar - self.beta
+        f_z, df_z = self.fn.value_and_slope(p_a_bar - self.beta)
         # W21 aligned: dg/dalpha = F[f_n(p - beta)], dg/dbeta = -alpha F[f_n'(p - beta)]
-        h1 = self._f_value.step(fn.value(z))
-        h2 = -self.alpha * self._f_slope.step(fn.derivative(z))
+        h1 = self._f_value.step(f_z)
+        h2 = -self.alpha * self._f_slope.step(df_z)
         if not data_ok or (h1 == 0.0 and h2 == 0.0):
             return False
         p = self._p
@@ -477,10 +497,10 @@ class RlsAdapter:
         # innovation T_ec_hat - g(x, p) with g = alpha f_n(p - beta) (omitted in W24 as printed), clipped
         innovation = torque_nm - self.alpha * h1
         limit = p.innovation_clip_sigma * math.sqrt(s)
-        innovation = min(max(innovation, -limit), limit)
+        innovation = clip(innovation, -limit, limit)
         # W24 corrected: x_k = x_{k-1} + K (T_ec_hat - g(x_{k-1})), projected on the bounds
-        self.alpha = min(max(self.alpha + k1 * innovation, self.alpha_min), self.alpha_max)
-        self.beta = min(max(self.beta + k2 * innovation, self.beta_min), self.beta_max)
+        self.alpha = clip(self.alpha + k1 * innovation, self.alpha_min, self.alpha_max)
+        self.beta = clip(self.beta + k2 * innovation, self.beta_min, self.beta_max)
         # W23 Joseph form P = (I - K H) P (I - K H)^T + K R K^T, + Q (departure): it keeps P
         # symmetric positive semi-definite for any K, also the clipped / projected steps
         a11 = 1.0 - k1 * h1
@@ -495,10 +515,10 @@ class RlsAdapter:
         n12 = m11 * a21 + m12 * a22 + r_nm2 * k1 * k2
         n22 = m21 * a21 + m22 * a22 + r_nm2 * k2 * k2 + self._q2
         # bounds on P: variances in [min, max], correlation |rho| <= rho_max (positive definite)
-        n11 = min(max(n11, p.p_alpha_min), p.p_alpha_max)
-        n22 = min(max(n22, p.p_beta_min_bar2), p.p_beta_max_bar2)
+        n11 = clip(n11, p.p_alpha_min, p.p_alpha_max)
+        n22 = clip(n22, p.p_beta_min_bar2, p.p_beta_max_bar2)
         c = p.rho_max * math.sqrt(n11 * n22)
-        self.p11, self.p12, self.p22 = n11, min(max(n12, -c), c), n22
+        self.p11, self.p12, self.p22 = n11, clip(n12, -c, c), n22
         self.innovation_nm = innovation
         self.s_nm2 = s
         self.k_alpha = k1
