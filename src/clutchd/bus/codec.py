@@ -273,17 +273,83 @@ def _compile_decoder(message_name: str, fields: Sequence[_Field], nbytes: int) -
     return decode
 
 
+class _EncodeField(NamedTuple):
+    """One signal as ``_compile_encoder`` needs it."""
+
+    bits: BitField
+    scale: Any
+    offset: Any
+    is_float: bool
+    raw_lo: float
+    raw_hi: float
+    label: str           # MESSAGE.SIGNAL, for the error message
+
+
+def _non_finite(label: str, value: float) -> None:
+    raise ValueError(f"{label}: non-finite value {value!r}")
+
+
+def _not_fitting(label: str, value: float, raw: int) -> None:
+    raise ValueError(f"{label}: {value!r} does not fit the signal (raw {raw})")
+
+
+def _compile_encoder(message_name: str, fields: Sequence[_EncodeField], nbytes: int) -> Callable[[Sequence[float]], bytes]:
+    """A function ``encode(values) -> payload`` for ``fields`` (one value each), generated once.
+
+    Per signal, as cantools' ``scaled_to_raw``: raw = round((value - offset) / scale), for
+    an integer scale and offset exact where the division is (``divmod``, as cantools'
+    LinearIntegerConversion: raws beyond 2**53), the IEEE bit pattern for a float signal;
+    then placed, ``(raw & mask) << shift`` (``BitField.bits_le`` for Motorola order), and
+    OR-ed into the payload. A non-finite value, or a raw value outside the field, raises
+    ``ValueError`` naming the signal. As in ``_compile_decoder`` the source holds only
+    numbers and generated names.
+    """
+    namespace: dict[str, Any] = {"isfinite": math.isfinite, "bits_of_float": bits_of_float,
+                                 "non_finite": _non_finite, "not_fitting": _not_fitting}
+    names = [f"v{i}" for i in range(len(fields))]
+    lines = ["def encode(values):", f"    {', '.join(names)}, = values" if names else "    () = values"]
+    placed = []
+    for i, f in enumerate(fields):
+        v, r = f"v{i}", f"r{i}"
+        namespace[f"label_{i}"] = f.label
+        scale = _literal(f.scale, f"scale_{i}", namespace)
+        offset = _literal(f.offset, f"offset_{i}", namespace)
+        lines.append(f"    if not isfinite({v}): non_finite(label_{i}, {v})")
+        if f.is_float:
+            lines.append(f"    {r} = bits_of_float({f.bits.length}, ({v} - {offset}) / {scale}, label_{i})")
+        else:
+            if type(f.scale) is int and type(f.offset) is int:
+                lines.append(f"    q{i}, m{i} = divmod({v} - {offset}, {scale})")
+                lines.append(f"    {r} = round(q{i} if m{i} == 0 else ({v} - {offset}) / {scale})")
+            else:
+                lines.append(f"    {r} = round(({v} - {offset}) / {scale})")
+            lo = _literal(f.raw_lo, f"raw_lo_{i}", namespace)
+            hi = _literal(f.raw_hi, f"raw_hi_{i}", namespace)
+            lines.append(f"    if not {lo} <= {r} <= {hi}: not_fitting(label_{i}, {v}, {r})")
+        if f.bits.big_endian:
+            namespace[f"place_{i}"] = f.bits.bits_le
+            placed.append(f"place_{i}({r})")
+        else:
+            placed.append(f"(({r} & {f.bits.mask}) << {f.bits.shift})")
+    lines.append(f"    return ({' | '.join(placed) or '0'}).to_bytes({nbytes}, 'little')")
+    exec(compile("\n".join(lines) + "\n", f"<FrameCodec.encode of {message_name}>", "exec"), namespace)
+    encode = namespace["encode"]
+    encode.__qualname__ = f"FrameCodec.encode[{message_name}]"
+    return encode
+
+
 class FrameCodec:
     """Decode/encode chosen signals of one message, compiled once.
 
     ``decode(data)``: the physical values in ``names`` order as a new list
-    (``data`` must be ``length`` bytes); a generated function, not a method.
+    (``data`` must be ``length`` bytes); ``encode(values)``: the payload for one
+    value per name. Both are generated functions, not methods.
     ``names`` fixes the order of ``decode``'s list and ``encode``'s argument
     (default: every signal of the message in DBC order). Choices (VAL_) are
     ignored: values are always numeric. Multiplexed signals are rejected.
     """
 
-    __slots__ = ("name", "key", "length", "names", "ranges", "decode", "_encode")
+    __slots__ = ("name", "key", "length", "names", "ranges", "decode", "encode")
 
     def __init__(self, message: Message, names: Sequence[str] | None = None) -> None:
         if names is None:
@@ -305,7 +371,7 @@ class FrameCodec:
         self.names: tuple[str, ...] = tuple(names)
         self.ranges: tuple[tuple[float, float], ...] = tuple(physical_range(s) for s in signals)
         fields = []
-        encode = []
+        encode_fields = []
         for signal in signals:
             bits = BitField(signal, message.length)
             scale, offset = signal.conversion.scale, signal.conversion.offset
@@ -316,36 +382,12 @@ class FrameCodec:
             half = 0 if signal.conversion.is_float else -raw_lo
             fields.append(_Field(bits, half, scale, offset,
                                  signal.length if signal.conversion.is_float else 0))
-            encode.append((bits, scale, offset, signal.conversion.is_float, raw_lo, raw_hi,
-                           f"{message.name}.{signal.name}"))
+            encode_fields.append(_EncodeField(bits, scale, offset, signal.conversion.is_float, raw_lo, raw_hi,
+                                       f"{message.name}.{signal.name}"))
         self.decode: Callable[[bytes], list[float]] = _compile_decoder(message.name, fields, message.length)
-        self._encode = tuple(encode)
-
-    def encode(self, values: Sequence[float]) -> bytes:
-        """Payload for ``values`` in ``names`` order; unused bits are 0.
-
-        Raw = round((value - offset) / scale) as cantools does (for an integer scale and
-        offset, exactly where the division is, as cantools does too). A non-finite value
-        or one whose raw value does not fit the field raises ``ValueError``: the
-        caller (``OutputPacker``) clamps into the DBC range beforehand.
-        """
-        x = 0
-        for (bits, scale, offset, is_float, raw_lo, raw_hi, label), value in zip(self._encode, values):
-            if not math.isfinite(value):
-                raise ValueError(f"{label}: non-finite value {value!r}")
-            if is_float:
-                raw = bits_of_float(bits.length, (value - offset) / scale, label)
-            else:
-                if type(scale) is int and type(offset) is int:
-                    # as cantools' LinearIntegerConversion: exact where the division is (raws beyond 2**53)
-                    quotient, remainder = divmod(value - offset, scale)
-                    raw = round(quotient if remainder == 0 else (value - offset) / scale)
-                else:
-                    raw = round((value - offset) / scale)
-                if not raw_lo <= raw <= raw_hi:
-                    raise ValueError(f"{label}: {value!r} does not fit the signal (raw {raw})")
-            x |= bits.bits_le(raw)
-        return x.to_bytes(self.length, "little")
+        # encode(values): the payload for one value per name, unused bits 0; a non-finite value
+        # or one that does not fit raises ValueError (``OutputPacker`` clamps beforehand)
+        self.encode: Callable[[Sequence[float]], bytes] = _compile_encoder(message.name, encode_fields, message.length)
 
 
 def bits_of_float(length: int, value: float, label: str) -> int:

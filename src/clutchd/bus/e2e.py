@@ -127,7 +127,8 @@ def e2e_signal_names(frame: str, counter_signal: str = "", crc_signal: str = "")
 class Protection:
     """J1850 counter + CRC of one frame, compiled once (constant ID prefix folded in)."""
 
-    __slots__ = ("frame_id", "length", "counter", "crc", "compute_crc", "_keep_mask")
+    __slots__ = ("frame_id", "length", "counter", "crc", "compute_crc", "_keep_mask", "_clear_mask",
+                 "_counter_bits", "_crc_bits")
 
     def __init__(self, frame_id: int, length: int, counter: BitField, crc: BitField) -> None:
         if counter.length != COUNTER_BITS or crc.length != CRC_BITS:
@@ -143,6 +144,11 @@ class Protection:
         self._keep_mask = all_bits & ~crc.bits_le(crc.mask)
         # compute_crc(data): CRC of bus.md over the ID and ``data`` with the CRC bits zeroed
         self.compute_crc: Callable[[bytes], int] = _compile_crc(length, seed, self._keep_mask)
+        # protect(): the payload without counter and CRC bits, then every counter and CRC
+        # value already placed in the payload (tables: one lookup each per frame)
+        self._clear_mask = self._keep_mask & ~counter.bits_le(counter.mask)
+        self._counter_bits = tuple(counter.bits_le(v) for v in range(COUNTER_MODULO))
+        self._crc_bits = tuple(crc.bits_le(v) for v in range(1 << CRC_BITS))
 
     @classmethod
     def from_message(cls, message: Message, counter_signal: str = "",
@@ -172,7 +178,6 @@ class Protection:
 
     def protect(self, data: bytes, counter: int) -> bytes:
         """``data`` with ``counter`` and the matching CRC written into their fields."""
-        x = int.from_bytes(data, "little") & self._keep_mask & ~self.counter.bits_le(self.counter.mask)
-        x |= self.counter.bits_le(counter % COUNTER_MODULO)
-        x |= self.crc.bits_le(self.compute_crc(x.to_bytes(self.length, "little")))
+        x = (int.from_bytes(data, "little") & self._clear_mask) | self._counter_bits[counter % COUNTER_MODULO]
+        x |= self._crc_bits[self.compute_crc(x.to_bytes(self.length, "little"))]
         return x.to_bytes(self.length, "little")
