@@ -287,7 +287,8 @@ class InputParser:
         bus + offset (dbcmap: unit on the bus -> internal unit), the bus value NaN where its
         frame is not usable, a "mean" of several sources NaN if any is missing. Then the
         request's plausibility, and the flags: every required measurement (request) input
-        finite, and none of them unmapped.
+        finite, and none of them unmapped. The source holds only TickInputs attribute names
+        (dbcmap's INPUTS table, never a name from a config or DBC) and generated names.
         """
         namespace: dict[str, Any] = {"NAN": NAN, "isfinite": math.isfinite, "sample": _sample_at_tick,
                                      "plausible": self._plausible_request}
