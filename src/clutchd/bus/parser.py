@@ -199,12 +199,11 @@ class InputParser:
     def __init__(self, plan: Plan, validity: ValidityParams = ValidityParams()) -> None:
         self._validity = validity
         self._frames = tuple(_FrameState(f, validity) for f in plan.rx_frames)
-        self._by_key = {f.frame.key: f for f in self._frames}
         # snapshot(t_s, inp): generated for this plan (``_compile_snapshot``)
         self.snapshot = self._compile_snapshot(plan)
         self.unknown_id = 0
         self.malformed = 0
-        rx_keys = set(self._by_key)
+        rx_keys = {f.frame.key for f in self._frames}
         self._own_keys = frozenset(k for k in plan.tx_keys if k not in rx_keys)
         self.foreign_sender = 0
         self.foreign_t_s = -math.inf
@@ -216,51 +215,85 @@ class InputParser:
         self._req_t_s = NAN
         self.request_abs = 0
         self.request_rate = 0
+        # update(t_s, arbitration_id, data): generated for this plan (``_compile_update``)
+        self.update = self._compile_update()
 
     # ------------------------------------------------------------ per frame
 
-    def update(self, t_s: float, arbitration_id: int, data: bytes) -> None:
-        """Take one received frame (``arbitration_id`` | EXTENDED_FLAG for 29-bit). Never raises."""
-        try:
-            state = self._by_key.get(arbitration_id)
-            if state is None:
-                if arbitration_id in self._own_keys:
-                    self.foreign_sender += 1
-                    self.foreign_t_s = t_s
-                else:
-                    self.unknown_id += 1
-                return
-            state.received += 1
-            if len(data) != state.length:
-                state.wrong_dlc += 1
-                self._bad(state)
-                return
-            values = state.decode(data)
-            protection = state.protection
-            if protection is not None:
-                counter = values[state.counter_index]
-                result = protection.check(data, counter, values[state.crc_index], state.last_counter)
-                if result:          # not E2E_OK (the one test on the common path)
-                    if result == E2E_CRC_ERROR:
-                        state.crc_error += 1
-                        self._bad(state)
-                        return
-                    if result == E2E_COUNTER_REPEAT:
-                        state.counter_repeat += 1
-                        self._bad(state)
-                        return
-                    if result == E2E_COUNTER_JUMP:   # frames were lost; this one is kept
-                        state.counter_jump += 1
-                        self.counter_jumps += 1
-                state.last_counter = counter
-            state.values = values
-            state.t_last_s = t_s
-            if state.checked and _range_failed(state, values):
-                self._bad(state)
-            elif state.bucket:
-                self._good(state)
-        except Exception:  # noqa: BLE001 - a malformed argument must not stop the receive path
-            self.malformed += 1
+    def _compile_update(self) -> Callable[[float, int, bytes], None]:
+        """``update(t_s, arbitration_id, data)``: take one received frame (``arbitration_id``
+        | EXTENDED_FLAG for 29-bit); never raises. Generated as one test per mapped frame
+        and, for that frame, straight-line code (the module doc's table):
+
+            received += 1; wrong DLC: drop, bad
+            values = decode(data)
+            E2E (``Protection.check``): CRC error or repeated counter: drop, bad;
+                                        counter jump: count, keep
+            latest values and time; a value out of range: NaN, bad; else good
+
+        Any other ID is one of clutchd's own (another sender) or unknown, counted. The
+        source holds only numbers and generated names.
+        """
+        namespace: dict[str, Any] = {"parser": self, "bad": self._bad, "good": self._good,
+                                     "e2e_rejected": self._e2e_rejected, "range_failed": _range_failed,
+                                     "other_id": self._other_id}
+        lines = ["def update(t_s, arbitration_id, data):", "    try:"]
+        for k, state in enumerate(self._frames):
+            namespace[f"f{k}"], namespace[f"decode{k}"] = state, state.decode
+            lines += [f"        if arbitration_id == {state.frame.key}:",
+                      f"            f = f{k}",
+                      "            f.received += 1",
+                      f"            if len(data) != {state.length}:",
+                      "                f.wrong_dlc += 1",
+                      "                bad(f)",
+                      "                return",
+                      f"            values = decode{k}(data)"]
+            if state.protection is not None:
+                namespace[f"check{k}"] = state.protection.check
+                lines += [f"            counter = values[{state.counter_index}]",
+                          f"            result = check{k}(data, counter, values[{state.crc_index}], f.last_counter)",
+                          "            if result and e2e_rejected(f, result):   # not E2E_OK: rare",
+                          "                return",
+                          "            f.last_counter = counter"]
+            lines += ["            f.values = values",
+                      "            f.t_last_s = t_s"]
+            if state.checked:
+                lines += ["            if range_failed(f, values):",
+                          "                bad(f)",
+                          "            elif f.bucket:",
+                          "                good(f)"]
+            else:
+                lines += ["            if f.bucket:",
+                          "                good(f)"]
+            lines.append("            return")
+        lines += ["        other_id(t_s, arbitration_id)",
+                  "    except Exception:  # a malformed argument must not stop the receive path",
+                  "        parser.malformed += 1"]
+        exec(compile("\n".join(lines) + "\n", "<InputParser.update>", "exec"), namespace)
+        return namespace["update"]  # type: ignore[no-any-return]
+
+    def _e2e_rejected(self, state: _FrameState, result: int) -> bool:
+        """Count an E2E result other than OK; True if the frame is dropped."""
+        if result == E2E_CRC_ERROR:
+            state.crc_error += 1
+            self._bad(state)
+            return True
+        if result == E2E_COUNTER_REPEAT:
+            state.counter_repeat += 1
+            self._bad(state)
+            return True
+        if result == E2E_COUNTER_JUMP:   # frames were lost; this one is kept
+            state.counter_jump += 1
+            self.counter_jumps += 1
+        return False
+
+    def _other_id(self, t_s: float, arbitration_id: int) -> None:
+        """A frame of no mapped ID: another sender on one of clutchd's own, or unknown."""
+        if arbitration_id in self._own_keys:
+            self.foreign_sender += 1
+            self.foreign_t_s = t_s
+        else:
+            self.unknown_id += 1
 
     def _bad(self, state: _FrameState) -> None:
         v = self._validity
