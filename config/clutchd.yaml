@@ -282,6 +282,7 @@ control:
     - 0.05
     reverse_torque_max_nm: 10.0
     capacity_margin_nm: 20.0
+    command_holdoff_s: 0.5
     independent:
       band_lo_nm: 8.0
       band_hi_nm: 40.0
@@ -348,6 +349,7 @@ control:
     L1_mm: 5.6
     L2_mm: 7.1
     period1_max_s: 3.0
+    p1_wheel_speed_min_rad_s: 5.0
     p2_torque_min_nm: 20.0
     p2_wheel_speed_min_rad_s: 5.0
     p2_gear_hold_min_s: 2.0

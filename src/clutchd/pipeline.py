@@ -32,15 +32,19 @@ class Pipeline:
         """A received frame into the latest-value store (never raises)."""
         self.parser.update(t_s, arbitration_id, data)
 
-    def step(self, t_s: float) -> TickOutputs:
+    def step(self, t_s: float, command_delivered: bool = True) -> TickOutputs:
         """One tick at ``t_s``: snapshot, control, gate. Returns the (reused) outputs.
 
         ``inputs.applied_target_pressure_bar``, the target pressure that really drove
         the clutch when it was not clutchd's own, is NaN (clutchd's own command acts)
         unless the plan routes a frame into it: replay of a log with CCU_1 frames.
+        ``command_delivered``: the previous tick's command reached the bus (live: the
+        send result; replay has no bus to fail).
         """
-        self.parser.snapshot(t_s, self.inputs)
-        return self.gate.apply(self.controller.step(self.inputs))
+        inputs = self.inputs
+        self.parser.snapshot(t_s, inputs)
+        inputs.command_delivered = command_delivered
+        return self.gate.apply(self.controller.step(inputs))
 
     def learned_state(self) -> LearnedState:
         return self.controller.learned_state()

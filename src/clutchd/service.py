@@ -202,6 +202,7 @@ class Service:
         self._on_time_ticks = 0
         self._t_s = 0.0
         self._silent = False
+        self._command_delivered = True      # the last tick's CCU_1 reached the bus (Pipeline.step)
 
     # the link's current bus and its receiving and sending ends
     @property
@@ -226,14 +227,14 @@ class Service:
         link, parser = self.link, self.parser
         # 1. sample  2. control  3. gate
         link.begin_tick(t_s)
-        out = self.pipeline.step(t_s)
+        out = self.pipeline.step(t_s, self._command_delivered)
         silent = self._other_sender(t_s)
         out.fault_flags = self.fault_flags.update(
             t_s, link.fault_events() + parser.foreign_sender, link.state != LINK_UP or silent,
             parser.rejected + parser.counter_jumps + parser.request_abs + parser.request_rate
             + self.stats.skipped)
         # 4. publish
-        sent_all = self._send(self.pipeline.packer.pack_fast(out), silent)
+        sent_all = self._command_delivered = self._send(self.pipeline.packer.pack_fast(out), silent)
         if k % self.cfg.loop.ccu3_every == 0:
             sent_all &= self._send(self.pipeline.packer.pack_slow(out), silent)
         link.end_tick(t_s)

@@ -198,12 +198,15 @@ class ClosedLoopRecord:
 
 def run_controller(controller: Controller, truth: tuple[float, float], requests: list[tuple[int, float]],
                    n_engagements: int, seed: int, torque_noise_nm: float = 0.0,
-                   rig: EngineClutchRig | None = None) -> list[ClosedLoopRecord]:
-    """The whole controller in closed loop with the rig: its p_t drives the clutch."""
+                   rig: EngineClutchRig | None = None, command_delivered: bool = True,
+                   applied_factor: float = 1.0) -> list[ClosedLoopRecord]:
+    """The whole controller in closed loop with the rig: ``applied_factor`` x its p_t drives
+    the clutch; ``command_delivered`` is what the shell tells it about its commands."""
     rng = random.Random(seed)
     rig = rig or EngineClutchRig()
     inp = TickInputs()
     inp.measurements_valid = inp.request_valid = True
+    inp.command_delivered = command_delivered
     inp.mot_speed_rad_s = rig.w_m
     records = []
     hold_end = max(k for k, (mode, _) in enumerate(requests) if mode == MODE_REQ_SLIP)
@@ -215,7 +218,7 @@ def run_controller(controller: Controller, truth: tuple[float, float], requests:
             inp.clutch_mode_req = mode
             inp.clutch_torque_req_nm = torque
             out = controller.step(inp)
-            rig.advance(out.target_pressure_bar, *truth)
+            rig.advance(applied_factor * out.target_pressure_bar, *truth)
             inp.t_s += DT_S
             if k == hold_end:
                 records.append(ClosedLoopRecord(torque, rig.t_c, (out.slope_gain, out.parallel_shift_bar)))

@@ -37,6 +37,26 @@ def test_closed_loop_torque_tracking_improves_to_within_2_percent(method):
     assert controller.learned_state().problem(controller.params) is None
 
 
+@pytest.mark.parametrize("method", ["independent", "rls"])
+def test_nothing_is_learned_while_the_commands_do_not_reach_the_bus(method):
+    """Commands lost on the way (sends failing, another node on clutchd's IDs): the clutch acts
+    on something else than clutchd's p_t (here 70 % of it), so its torque contradicts the map
+    from p_t. Those ticks must leave alpha and beta as they were; the same ticks reported as
+    delivered (a chain that really lost 30 %) are learned from."""
+    moved = {}
+    for delivered in (False, True):
+        controller = Controller(ControllerParams(tptm=TptmParams(method=method)), DT_S)
+        truth = (1.0, 0.0)
+        run_controller(controller, truth, request_profile(40.0, 0.8, 0.4), 3, seed=2)
+        before = (controller.adaptation.alpha, controller.adaptation.beta)
+        run_controller(controller, truth, request_profile(40.0, 0.8, 0.4), 3, seed=3,
+                       command_delivered=delivered, applied_factor=0.7)
+        assert controller.detector.count == 6
+        moved[delivered] = (controller.adaptation.alpha - before[0], controller.adaptation.beta - before[1])
+    assert moved[False] == (0.0, 0.0)
+    assert abs(moved[True][0]) > 0.05 or abs(moved[True][1]) > 0.1
+
+
 def test_step_returns_the_same_outputs_object():
     controller = Controller(PARAMS, DT_S)
     out = controller.step(engaged_inputs())

@@ -518,6 +518,30 @@ def test_constant_torque_period_is_discarded_as_small_change():
     assert est.l_hat == 1.2 and est.n_periods == 0
 
 
+@pytest.mark.parametrize("standstill", [True, False])
+def test_period_1_at_standstill_is_discarded(standstill):
+    """The engine takes over 40 Nm from the motor while the piston is in the window: learned
+    from when driving, discarded at standstill (the brakes hold the shaft, the wheel speed
+    sensors read 0) however consistent the numbers look."""
+    est = NetTorqueEstimator(PARAMS_P1, DRIVELINE, DT_S)
+    inp = _steady_inputs()
+    if standstill:
+        inp.mot_speed_rad_s = inp.trans_in_speed_rad_s = inp.wheel_speed_rad_s = 0.0
+    _advance(est, inp, 1.0)
+    inp.piston_pos_mm = 3.0
+    _advance(est, inp, 0.2)
+    inp.eng_torque_nom_nm += 40.0
+    inp.mot_torque_nm -= 40.0
+    _advance(est, inp, 0.5)
+    inp.piston_pos_mm = 8.0
+    _advance(est, inp, 0.1)
+    assert est.last_period.reason == ("standstill" if standstill else "accepted")
+    if not standstill:
+        assert est.last_period.dT_e_back_nm == pytest.approx(40.0, rel=0.01)
+    assert est.n_discarded["standstill"] == (1 if standstill else 0)
+    assert est.n_periods == (0 if standstill else 1)
+
+
 def test_stuck_piston_gives_one_too_long_period_and_waits_for_the_window_to_end():
     est = NetTorqueEstimator(PARAMS_P1, DRIVELINE, DT_S)
     inp = _steady_inputs()

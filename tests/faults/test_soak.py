@@ -55,3 +55,36 @@ def test_random_faults_for_400_s_leave_clutchd_in_control(cfg, plan):
         sum(injected.values()), sum(injected.values()),   # asserted above: every episode recovered
         "-", "all episodes ended up", f"faults={link.faults}, recoveries={link.recoveries}; "
         f"receive queue max {watch.max_rx_queue} frames; overruns 0"))
+
+
+# The 24 h soak's run 137 (idle-slip, seed 1) injected ENOBUFS for 0.87 s inside a slip hold:
+# the actuator ECU timed out and opened the clutch, and it grabbed again when the commands came
+# back. Before clutchd stopped learning from ticks whose command had not reached the bus, that
+# taught alpha +11 % for good (1.09 -> 1.22 in the soak; 1.07 -> 1.75 from nominal values), and
+# the re-grab at standstill gave a net-torque period with l_k = 2.4 (l 1.0 -> 1.36).
+SOAK_RUN_ENOBUFS_IN_A_HOLD = 137
+# the faulted run against the same run without faults, at the end (400 s, 10 engagements): the
+# fault cuts one engagement short, which the independent method's average then weighs in
+ALPHA_REL_TOL = 0.03
+BETA_TOL_BAR = 0.03
+
+
+def test_faults_teach_the_adapters_nothing(cfg, plan):
+    soak = _soak_module()
+    rng = random.Random(SEED)
+    for run_no in range(SOAK_RUN_ENOBUFS_IN_A_HOLD):
+        scenario = load_scenario(soak.SCENARIOS[run_no % len(soak.SCENARIOS)])
+        schedule = soak.fault_schedule(rng, scenario.duration_s)
+    assert ("enobufs", pytest.approx(61.1, abs=0.05), pytest.approx(62.0, abs=0.05)) in schedule
+    learned = {}
+    for name, faults in (("faulted", schedule), ("clean", [])):
+        service, injector, watch, _ = soak.run_once(cfg, plan, scenario, None, faults, scenario.duration_s,
+                                                    lambda inj: soak.Watch(cfg, inj, None))
+        learned[name] = service.controller.learned_state()
+        assert sum(injector.injected.values()) == len(faults)
+    f, c = learned["faulted"], learned["clean"]
+    print(f"\nsoak run {SOAK_RUN_ENOBUFS_IN_A_HOLD} ({scenario.duration_s:.0f} s): alpha {f.alpha:.4f} vs {c.alpha:.4f} "
+          f"without faults, beta {f.beta_bar:+.4f} vs {c.beta_bar:+.4f} bar, l {f.l_hat:.4f} vs {c.l_hat:.4f}")
+    assert abs(f.alpha / c.alpha - 1.0) <= ALPHA_REL_TOL
+    assert abs(f.beta_bar - c.beta_bar) <= BETA_TOL_BAR
+    assert f.l_hat == c.l_hat == 1.0 and f.n_periods == c.n_periods == 0

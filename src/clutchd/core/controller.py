@@ -65,7 +65,7 @@ class Controller:
 
     __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "adaptation", "feedforward", "out",
                  "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
-                 "_p_applied_max")
+                 "_p_applied_max", "_holdoff_ticks", "_since_delivered")
 
     def __init__(self, params: ControllerParams, dt_s: float, learned: LearnedState | None = None) -> None:
         require(dt_s > 0.0, f"dt_s must be > 0, got {dt_s}")
@@ -88,6 +88,8 @@ class Controller:
         self._l_min, self._l_max = params.netorque.l_min, params.netorque.l_max
         self._torque_req_max = params.feedforward.torque_abs_max_nm
         self._p_applied_max = params.gate.p_max_bar
+        self._holdoff_ticks = math.ceil(params.tptm.command_holdoff_s / dt_s - 1e-9)
+        self._since_delivered = 0        # ticks with clutchd's command on the bus, up to the hold-off
         self._l_used = self.netorque.torque_constant
         self._est_eng_torque = 0.0
         self.out = TickOutputs()
@@ -108,6 +110,13 @@ class Controller:
 
         # 2. validity
         measurements_ok = inp.measurements_valid is True
+        # the clutch acted on clutchd's command (TptmParams.command_holdoff_s): else the samples
+        # say nothing about the map from clutchd's p_t, and must not teach it
+        if inp.command_delivered is not True:
+            self._since_delivered = 0
+        elif self._since_delivered <= self._holdoff_ticks:
+            self._since_delivered += 1
+        commanded = self._since_delivered > self._holdoff_ticks
         request_ok = inp.request_valid is True and (
             mode_req == MODE_REQ_OPEN or mode_req == MODE_REQ_LOCK
             or (mode_req == MODE_REQ_SLIP and abs(torque_req) <= self._torque_req_max))
@@ -134,7 +143,7 @@ class Controller:
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
                 adaptation.end_engagement()
-            adaptation.step(p_applied, detector.torque_nm, data_ok, inp.oil_temp_degc)
+            adaptation.step(p_applied, detector.torque_nm, data_ok and commanded, inp.oil_temp_degc)
         else:
             # frozen: no detection, no adaptation; the actuator model still follows p_t
             adaptation.step(p_applied, 0.0, False, inp.oil_temp_degc)

@@ -78,7 +78,10 @@ Departures from the printed paper, and why
   when a sample inside it is missing or implausible (NaN/inf, ``measurements_valid``
   False, out of range, a speed step no vehicle can make), the gear is not a table gear
   or changes, a shift is active, it began before the filters settled after missing data
-  or a gear change, period 1 lasts longer than ``period1_max_s``, ``|dT_e_nom|`` is not
+  or a gear change, period 1 lasts longer than ``period1_max_s`` or sees the wheel speed
+  at or below ``p1_wheel_speed_min_rad_s`` (standstill: the brakes hold the shaft and the
+  wheel speed sensors drop out; an engine clutch slipping there, or an actuator dropping
+  out and grabbing again, is not the paper's engagement), ``|dT_e_nom|`` is not
   above ``dT_nom_min_nm``, the measured ratio is implausible (opposite signs, or
   ``l_k = |dT_e_back|/|dT_e_nom|`` outside ``[l_min/ratio_gate, l_max*ratio_gate]``), or
   it is an outlier: once ``outlier_min_periods`` periods are averaged, ``|l_k - l_avg|
@@ -167,6 +170,10 @@ class NetTorqueParams:
     L1_mm: float = param(5.6, 0.0, 100.0, "mm", "period 1 (N21): lower piston position bound")
     L2_mm: float = param(7.1, 0.0, 100.0, "mm", "period 1 (N21): upper piston position bound")
     period1_max_s: float = param(3.0, 0.05, 60.0, "s", "a longer period 1 is discarded")
+    p1_wheel_speed_min_rad_s: float = param(
+        5.0, 0.0, None, "rad/s",
+        "a period 1 with w_w at or below this inside is discarded: at standstill the output shaft is "
+        "held by the brakes and the wheel speed sensors read 0 (dropout)")
     p2_torque_min_nm: float = param(20.0, None, None, "Nm", "period 2 (N22): a, T_e > a")
     p2_wheel_speed_min_rad_s: float = param(5.0, 0.0, None, "rad/s", "period 2 (N22): b, w_w > b")
     p2_gear_hold_min_s: float = param(2.0, 0.0, 600.0, "s", "period 2 (N22): g_lo < t_s")
@@ -235,6 +242,7 @@ DISCARD_REASONS: tuple[str, ...] = (
     "shift",          # shift active or "between gears" inside
     "gear_change",    # the gear differs from the one at t0
     "too_long",       # period 1 longer than period1_max_s
+    "standstill",     # period 1 with the wheel speed at or below p1_wheel_speed_min_rad_s inside
     "small_change",   # |dT_e_nom| not above dT_nom_min_nm
     "implausible",    # dT_e_back and dT_e_nom of opposite sign, or their ratio out of the gate
     "outlier",        # l_k far from the running average l_avg
@@ -476,6 +484,8 @@ class NetTorqueEstimator:
                 self._advance(pr, inp.t_s, cond, gear, gear_raw, shift)
             elif not cond:
                 pr.state = _IDLE
+            if pr.kind == "period1" and pr.state == _ACTIVE and not w_w > p.p1_wheel_speed_min_rad_s:
+                self._spoil(pr, "standstill")
         return l_used
 
     # ------------------------------------------------------------- samples

@@ -254,6 +254,10 @@ class TptmParams:
     capacity_margin_nm: float = param(20.0, 0.0, 1e6, "Nm",
                                       "plausibility: a sample above alpha_max f_n(A[p_t] - beta_min) + this, "
                                       "more than any map within the bounds can carry, is rejected")
+    command_holdoff_s: float = param(0.5, 0.0, 60.0, "s",
+                                     "no adaptation while clutchd's commands do not reach the bus, nor for "
+                                     "this long after they do again: meanwhile the actuator ECU acts on its "
+                                     "timeout (de-energised), and then needs its dead time and lag")
     independent: IndependentParams = IndependentParams()
     rls: RlsParams = RlsParams()
 

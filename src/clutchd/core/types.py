@@ -58,6 +58,10 @@ class TickInputs:
     # False freezes estimation/adaptation (measurements) or forces fallback (request).
     measurements_valid: bool = False
     request_valid: bool = False
+    # clutchd's command of the previous tick reached the bus (the shell's send result): False
+    # while sends fail or another node owns clutchd's IDs; the actuator then acts on something
+    # else (its timeout: de-energised), so nothing may be learned from it (TptmParams).
+    command_delivered: bool = True
 
     def clear(self) -> None:
         """Mark every signal as missing (used before a snapshot fills it)."""
@@ -71,7 +75,8 @@ class TickInputs:
 # The inputs that come from bus signals (the mapping's logical inputs).
 INPUT_SIGNAL_NAMES: tuple[str, ...] = tuple(
     f.name for f in fields(TickInputs)
-    if f.name not in ("t_s", "measurements_valid", "request_valid", "applied_target_pressure_bar")
+    if f.name not in ("t_s", "measurements_valid", "request_valid", "applied_target_pressure_bar",
+                      "command_delivered")
 )
 _INPUT_SIGNALS = INPUT_SIGNAL_NAMES
 
