@@ -63,6 +63,12 @@ def _check_encode(message, data) -> None:
     _check_decode(message, ours)
 
 
+def _check_decode_and_encode(message, data) -> None:
+    """Both directions against cantools on random payloads and values of ``message``."""
+    _check_decode(message, data.draw(st.binary(min_size=message.length, max_size=message.length)))
+    _check_encode(message, data)
+
+
 def _messages(paths, strict=True):
     db, _ = load_database([str(p) for p in paths], strict=strict)
     return _comparable(db)
@@ -90,9 +96,7 @@ def test_encode_equals_cantools_on_clutchd_dbc(data):
 @given(st.data())
 def test_decode_and_encode_equal_cantools_on_mixed_byte_orders_and_floats(data):
     """Motorola signed fields crossing bytes, Intel at odd offsets, float32/64 both orders, 5-byte frames."""
-    message = data.draw(st.sampled_from(FIELD_LIKE_MESSAGES))
-    _check_decode(message, data.draw(st.binary(min_size=message.length, max_size=message.length)))
-    _check_encode(message, data)
+    _check_decode_and_encode(data.draw(st.sampled_from(FIELD_LIKE_MESSAGES)), data)
 
 
 @toyota
@@ -215,6 +219,4 @@ def test_struct_layouts_take_the_whole_byte_fields_from_struct():
 @SETTINGS
 @given(st.data())
 def test_decode_equals_cantools_on_struct_extracted_fields(data):
-    message = data.draw(st.sampled_from(STRUCT_LAYOUT_MESSAGES))
-    _check_decode(message, data.draw(st.binary(min_size=message.length, max_size=message.length)))
-    _check_encode(message, data)
+    _check_decode_and_encode(data.draw(st.sampled_from(STRUCT_LAYOUT_MESSAGES)), data)

@@ -122,13 +122,11 @@ class _FrameState:
         self.extrapolated = frame.extrapolated
         self.horizon_s = min(self.timeout_s, frame.extrapolate_max_s)
         self.min_span_s = EXTRAPOLATE_MIN_SPAN_PERIODS * frame.cycle_time_s
-        self.sampled = self.values
+        self.sampled = [NAN] * len(frame.codec.names)   # read by the tick only if extrapolated
         self.x_last = [NAN] * len(frame.codec.names)
         self.x_prev = [NAN] * len(frame.codec.names)
         self.t_seen_s = -math.inf
         self.t_prev_s = -math.inf
-        if self.extrapolated:
-            self.sampled = [NAN] * len(frame.codec.names)
         for name in COUNTER_NAMES:
             setattr(self, name, 0)
 
