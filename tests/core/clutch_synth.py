@@ -194,32 +194,40 @@ class ClosedLoopRecord:
     requested_nm: float       # at the end of the hold
     achieved_nm: float        # true clutch torque at the end of the hold
     alpha_beta: tuple[float, float]
+    learned_ticks: list[int]  # ticks of the request profile where the selected adapter learned
 
 
 def run_controller(controller: Controller, truth: tuple[float, float], requests: list[tuple[int, float]],
                    n_engagements: int, seed: int, torque_noise_nm: float = 0.0,
                    rig: EngineClutchRig | None = None, command_delivered: bool = True,
-                   applied_factor: float = 1.0) -> list[ClosedLoopRecord]:
+                   applied_factor: float = 1.0, dead_ticks: range = range(0)) -> list[ClosedLoopRecord]:
     """The whole controller in closed loop with the rig: ``applied_factor`` x its p_t drives
-    the clutch; ``command_delivered`` is what the shell tells it about its commands."""
+    the clutch; ``command_delivered`` is what the shell tells it about its commands. In the
+    ticks ``dead_ticks`` of each request profile the bus is dead: no valid measurements, the
+    commands not delivered, the actuator de-energised on its timeout (p 0)."""
     rng = random.Random(seed)
     rig = rig or EngineClutchRig()
     inp = TickInputs()
-    inp.measurements_valid = inp.request_valid = True
-    inp.command_delivered = command_delivered
+    inp.request_valid = True
     inp.mot_speed_rad_s = rig.w_m
     records = []
     hold_end = max(k for k, (mode, _) in enumerate(requests) if mode == MODE_REQ_SLIP)
     for _ in range(n_engagements):
+        learned = []
         for k, (mode, torque) in enumerate(requests):
+            dead = k in dead_ticks
+            inp.measurements_valid = not dead
+            inp.command_delivered = command_delivered and not dead
             t_e, w_e = rig.sample()
             inp.eng_torque_nom_nm = t_e + rng.gauss(0.0, torque_noise_nm)
             inp.eng_speed_rad_s = round(w_e / SPEED_LSB_RAD_S) * SPEED_LSB_RAD_S
             inp.clutch_mode_req = mode
             inp.clutch_torque_req_nm = torque
             out = controller.step(inp)
-            rig.advance(applied_factor * out.target_pressure_bar, *truth)
+            if out.adapt_active:
+                learned.append(k)
+            rig.advance(0.0 if dead else applied_factor * out.target_pressure_bar, *truth)
             inp.t_s += DT_S
             if k == hold_end:
-                records.append(ClosedLoopRecord(torque, rig.t_c, (out.slope_gain, out.parallel_shift_bar)))
+                records.append(ClosedLoopRecord(torque, rig.t_c, (out.slope_gain, out.parallel_shift_bar), learned))
     return records

@@ -57,6 +57,27 @@ def test_nothing_is_learned_while_the_commands_do_not_reach_the_bus(method):
     assert abs(moved[True][0]) > 0.05 or abs(moved[True][1]) > 0.1
 
 
+@pytest.mark.parametrize("method", ["independent", "rls"])
+def test_an_engagement_resumed_after_a_dead_bus_teaches_nothing(method):
+    """A dead bus inside a slip hold (soak run 40 had one before a slip engagement): the actuator
+    opens on its timeout, the observer restarts, and when the bus returns the clutch grabs again
+    out of a transient the map does not describe. Only an engagement entered from a released
+    clutch with valid data since is learned from: nothing more in this one, the next one again."""
+    controller = Controller(ControllerParams(tptm=TptmParams(method=method)), DT_S)
+    requests = request_profile(40.0, 0.8, 2.0)             # ramp ticks 0-79, hold 80-279
+    dead = range(100, 130)
+    truth = (1.1, -0.1)
+    run_controller(controller, truth, requests, 1, seed=4)   # ends released
+    faulted, after = run_controller(controller, truth, requests, 1, seed=5, dead_ticks=dead) + \
+        run_controller(controller, truth, requests, 1, seed=6)
+    # the grab after the dead bus is an engagement of its own (the restarted observer is not
+    # settled for longer than the detector's hold-off), entered from no release
+    assert controller.detector.count == 4
+    assert faulted.learned_ticks and max(faulted.learned_ticks) < dead.start
+    # the same hold without the dead bus is learned from to its end; and so is the next engagement
+    assert max(after.learned_ticks) > dead.stop + 100
+
+
 def test_step_returns_the_same_outputs_object():
     controller = Controller(PARAMS, DT_S)
     out = controller.step(engaged_inputs())

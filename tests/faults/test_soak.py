@@ -57,25 +57,42 @@ def test_random_faults_for_400_s_leave_clutchd_in_control(cfg, plan):
         f"receive queue max {watch.max_rx_queue} frames; overruns 0"))
 
 
-# The 24 h soak's run 137 (idle-slip, seed 1) injected ENOBUFS for 0.87 s inside a slip hold:
-# the actuator ECU timed out and opened the clutch, and it grabbed again when the commands came
-# back. Before clutchd stopped learning from ticks whose command had not reached the bus, that
-# taught alpha +11 % for good (1.09 -> 1.22 in the soak; 1.07 -> 1.75 from nominal values), and
-# the re-grab at standstill gave a net-torque period with l_k = 2.4 (l 1.0 -> 1.36).
-SOAK_RUN_ENOBUFS_IN_A_HOLD = 137
-# the faulted run against the same run without faults, at the end (400 s, 10 engagements): the
-# fault cuts one engagement short, which the independent method's average then weighs in
-ALPHA_REL_TOL = 0.03
-BETA_TOL_BAR = 0.03
-
-
-def test_faults_teach_the_adapters_nothing(cfg, plan):
-    soak = _soak_module()
+def _schedule_of_run(soak, run_no: int):
+    """The scenario and fault schedule of the soak's run ``run_no`` (as it prints them, from 1)."""
     rng = random.Random(SEED)
-    for run_no in range(SOAK_RUN_ENOBUFS_IN_A_HOLD):
-        scenario = load_scenario(soak.SCENARIOS[run_no % len(soak.SCENARIOS)])
+    for k in range(run_no):
+        scenario = load_scenario(soak.SCENARIOS[k % len(soak.SCENARIOS)])
         schedule = soak.fault_schedule(rng, scenario.duration_s)
-    assert ("enobufs", pytest.approx(61.1, abs=0.05), pytest.approx(62.0, abs=0.05)) in schedule
+    return scenario, schedule
+
+
+# Runs of the 24 h soak whose faults taught the adapters before clutchd stopped it, each run
+# with its faults against the same run without any, from nominal values, at the end:
+# - 137 (idle-slip): ENOBUFS for 0.87 s inside a slip hold; the actuator ECU timed out and opened
+#   the clutch, which grabbed again when the commands came back. Before clutchd stopped learning
+#   from ticks whose command had not reached the bus, that taught alpha +11 % for good (1.09 ->
+#   1.22 in the soak; 1.07 -> 1.75 from nominal values), and the re-grab at standstill gave a
+#   net-torque period with l_k = 2.4 (l 1.0 -> 1.36). The fault cuts one engagement short, which
+#   the independent method's average then weighs in: alpha within 3 %, beta within 0.03 bar.
+# - 40 (drive): a dead bus for 2.8 s; when it came back the hybrid controller asked lock, then
+#   slip, and the engagement began out of the lock transient with T_ec_hat ~290 Nm: alpha 1.03 ->
+#   1.45 before clutchd learned only from engagements entered from a released clutch. Drive's
+#   engagements are 0.4 s slips to synchronise the engine, and how much one of them moves beta
+#   depends on where the run's history left the map (at 334 s one moves it 0.09 bar in the
+#   faulted run, 0.002 in the clean, no fault within 15 s): beta is not compared, alpha within
+#   6 %, l within 0.03 (21 faults, two of the 22 net-torque periods lost).
+FAULT_RUNS = [  # run, the fault in it that taught, alpha rel. tol., beta tol. (bar), l tol.
+    (137, ("enobufs", 61.1, 62.0), 0.03, 0.03, 0.0),
+    (40, ("dead", 281.3, 284.2), 0.06, None, 0.03),
+]
+
+
+@pytest.mark.parametrize("run_no, fault, alpha_rel_tol, beta_tol_bar, l_tol", FAULT_RUNS)
+def test_faults_teach_the_adapters_nothing(cfg, plan, run_no, fault, alpha_rel_tol, beta_tol_bar, l_tol):
+    soak = _soak_module()
+    scenario, schedule = _schedule_of_run(soak, run_no)
+    kind, start_s, end_s = fault
+    assert (kind, pytest.approx(start_s, abs=0.05), pytest.approx(end_s, abs=0.05)) in schedule
     learned = {}
     for name, faults in (("faulted", schedule), ("clean", [])):
         service, injector, watch, _ = soak.run_once(cfg, plan, scenario, None, faults, scenario.duration_s,
@@ -83,8 +100,10 @@ def test_faults_teach_the_adapters_nothing(cfg, plan):
         learned[name] = service.controller.learned_state()
         assert sum(injector.injected.values()) == len(faults)
     f, c = learned["faulted"], learned["clean"]
-    print(f"\nsoak run {SOAK_RUN_ENOBUFS_IN_A_HOLD} ({scenario.duration_s:.0f} s): alpha {f.alpha:.4f} vs {c.alpha:.4f} "
-          f"without faults, beta {f.beta_bar:+.4f} vs {c.beta_bar:+.4f} bar, l {f.l_hat:.4f} vs {c.l_hat:.4f}")
-    assert abs(f.alpha / c.alpha - 1.0) <= ALPHA_REL_TOL
-    assert abs(f.beta_bar - c.beta_bar) <= BETA_TOL_BAR
-    assert f.l_hat == c.l_hat == 1.0 and f.n_periods == c.n_periods == 0
+    print(f"\nsoak run {run_no} ({scenario.name}, {scenario.duration_s:.0f} s, {len(schedule)} faults): alpha "
+          f"{f.alpha:.4f} vs {c.alpha:.4f} without faults, beta {f.beta_bar:+.4f} vs {c.beta_bar:+.4f} bar, "
+          f"l {f.l_hat:.4f} vs {c.l_hat:.4f}")
+    assert abs(f.alpha / c.alpha - 1.0) <= alpha_rel_tol
+    if beta_tol_bar is not None:
+        assert abs(f.beta_bar - c.beta_bar) <= beta_tol_bar
+    assert abs(f.l_hat - c.l_hat) <= l_tol

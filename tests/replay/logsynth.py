@@ -4,7 +4,8 @@ Every input frame of ``dbc/clutchd.dbc`` at 10 ms (EMS_1, MCU_1, TCU_1, ESC_1,
 ECA_1, HCU_1) and optionally CCU_1, E2E-protected (counter + CRC-8/J1850), with
 simple open-loop signals: the hybrid controller cycles open -> slip (torque
 request ramp) -> lock every ``MODE_CYCLE_S``, the slip speed closes during the
-slip phase, engine speed and torque are slow sines, CCU_1 carries a target
+slip phase, engine speed is a slow sine, engine torque too but zero while the
+clutch is open, CCU_1 carries a target
 pressure that follows the request. Nothing here is a model of the plant: the
 logs exercise replay (timeline, parser, tap, CSV), not the estimator's physics.
 
@@ -53,7 +54,9 @@ def signals(t_s: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
     eng_rpm = 1500.0 + 300.0 * np.sin(2 * math.pi * t_s / 30.0)
     slip_rpm = np.where(mode == 0, 500.0, np.where(mode == 1, 500.0 * (1.0 - slip_frac), 0.0))
     mot_rpm = eng_rpm - slip_rpm
-    eng_torque = 60.0 + 20.0 * np.sin(2 * math.pi * t_s / 7.0)
+    # the engine loaded only through the clutch: no net torque while it is open (a released
+    # clutch, from which the adapters learn, transmits nothing)
+    eng_torque = np.where(mode == 0, 0.0, 60.0 + 20.0 * np.sin(2 * math.pi * t_s / 7.0))
     target_bar = np.where(mode == 1, 1.0 + 0.03 * torque_req, np.where(mode == 2, 10.0, 0.0))
     one = np.ones_like(t_s)
     return {

@@ -14,6 +14,12 @@ adapters hold; the actuator model keeps following p_t), the feedforward goes on.
 An invalid request (or an unusable one: unknown mode, missing or implausible
 torque in slip mode) ramps p_t to the fallback pressure (CTRL_FALLBACK).
 
+The TPTM adapters learn only from an engagement entered from a released clutch
+(SlipDetector.released) with valid measurements and clutchd's commands on the bus
+from then on: the situation the method is made for. One that begins after a fault
+without a release in between (out of a lock transient, an observer restart, an
+actuator that acted on its timeout) says nothing reliable about the map.
+
 Detection and adaptation use the p_t commanded on the previous tick: that is
 the command acting on the clutch during the interval that ends at this sample.
 
@@ -65,7 +71,7 @@ class Controller:
 
     __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "adaptation", "feedforward", "out",
                  "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
-                 "_p_applied_max", "_holdoff_ticks", "_since_delivered")
+                 "_p_applied_max", "_holdoff_ticks", "_since_delivered", "_from_release")
 
     def __init__(self, params: ControllerParams, dt_s: float, learned: LearnedState | None = None) -> None:
         require(dt_s > 0.0, f"dt_s must be > 0, got {dt_s}")
@@ -90,6 +96,7 @@ class Controller:
         self._p_applied_max = params.gate.p_max_bar
         self._holdoff_ticks = math.ceil(params.tptm.command_holdoff_s / dt_s - 1e-9)
         self._since_delivered = 0        # ticks with clutchd's command on the bus, up to the hold-off
+        self._from_release = False       # valid data and commands on the bus since a released clutch
         self._l_used = self.netorque.torque_constant
         self._est_eng_torque = 0.0
         self.out = TickOutputs()
@@ -140,11 +147,13 @@ class Controller:
             # 5. slip-engagement detection (W14-W16), torque signed by the slip direction
             detector = self.detector
             data_ok = detector.step(p_applied, w_e - w_m, t_ec_hat, observer.settled)
+            self._from_release = commanded and (self._from_release or detector.released)
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
                 adaptation.end_engagement()
-            adaptation.step(p_applied, detector.torque_nm, data_ok and commanded, inp.oil_temp_degc)
+            adaptation.step(p_applied, detector.torque_nm, data_ok and self._from_release, inp.oil_temp_degc)
         else:
+            self._from_release = False
             # frozen: no detection, no adaptation; the actuator model still follows p_t
             adaptation.step(p_applied, 0.0, False, inp.oil_temp_degc)
 

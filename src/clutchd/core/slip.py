@@ -22,6 +22,10 @@ sample. Applied per sample, it selects samples by their own noise (near c4
 only those with positive noise pass), which biases the TPTM towards more
 torque at low pressure; the adapters select samples on their noise-free model
 torque instead (tptm.py).
+
+``released``: this tick the clutch is open and slipping with a settled estimate
+(W15 holds, W16 does not, no engagement): the state a slip engagement starts
+from. The controller learns only from engagements entered from it (controller.py).
 """
 
 from __future__ import annotations
@@ -52,13 +56,14 @@ class SlipDetector:
     After ``step``: ``data_ok`` (use this tick's data), ``engaged``, the one-tick
     events ``started`` / ``ended`` (both can be True on a direction change:
     the old engagement ended, a new one started), ``direction`` of the current
-    or last engagement (+1 engine faster than motor, -1 otherwise) and
+    or last engagement (+1 engine faster than motor, -1 otherwise), ``released``
+    (open and slipping, see the module docstring) and
     ``torque_nm`` = sign(w_e - w_m) * T_ec_hat, the transmitted torque the
     adapters use.
     """
 
     __slots__ = ("params", "_hold_off_ticks", "count", "engaged", "data_ok", "started", "ended",
-                 "direction", "torque_nm", "_gap_ticks")
+                 "direction", "torque_nm", "released", "_gap_ticks")
 
     def __init__(self, params: SlipParams, dt_s: float, count: int = 0) -> None:
         self.params = params
@@ -70,6 +75,7 @@ class SlipDetector:
         self.ended = False
         self.direction = 1
         self.torque_nm = 0.0
+        self.released = False
         self._gap_ticks = 0
 
     def step(self, p_t_bar: float, slip_rad_s: float, t_ec_hat_nm: float, estimate_ok: bool) -> bool:
@@ -79,7 +85,8 @@ class SlipDetector:
         torque = direction * t_ec_hat_nm
         self.torque_nm = torque
         # W14, W15
-        usable = estimate_ok and p.c1_bar < p_t_bar < p.c2_bar and p.c3_rad_s < abs(slip_rad_s)
+        slipping = estimate_ok and p.c3_rad_s < abs(slip_rad_s)
+        usable = slipping and p.c1_bar < p_t_bar < p.c2_bar
         started = ended = False
         # W16 (with W14, W15) starts or continues an engagement
         if usable and p.c4_nm < torque:
@@ -98,6 +105,7 @@ class SlipDetector:
                 ended = True
                 self.engaged = False
         ok = usable and self.engaged and direction == self.direction
+        self.released = slipping and not self.engaged and torque <= p.c4_nm
         self.data_ok = ok
         self.started = started
         self.ended = ended
