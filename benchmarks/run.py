@@ -15,6 +15,7 @@ BENCHMARKS = [
     ("bench_hil.py", [], ["--seconds", "60"]),
     ("bench_replay.py", [], ["--minutes", "6"]),
     ("bench_loop.py", [], ["--seconds", "10"]),
+    ("drive_seeds.py", [], ["--seeds", "1"]),
 ]
 
 

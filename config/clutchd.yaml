@@ -365,7 +365,7 @@ control:
     outlier_min_periods: 10
     outlier_max_in_row: 5
     observer_uses: averaged
-    w_m_weight: 0.8
+    w_m_weight: 0.0
     deriv_filter_hz: 5.0
     filter_settle_s: 0.3
     speed_abs_max_rad_s: 1500.0

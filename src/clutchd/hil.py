@@ -142,7 +142,8 @@ def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedS
                 record: Callable[[float, int, bytes], None] | None = None,
                 progress: Callable[[float, float], None] | None = None,
                 restart_at_s: float | None = None,
-                bus_interface: str = "clutchd_loopback") -> ClosedLoopResult:
+                bus_interface: str = "clutchd_loopback",
+                on_service: Callable[[Service], None] | None = None) -> ClosedLoopResult:
     """Run ``scenario`` against clutchd in this process, on simulated time, to its end.
 
     ``restart_at_s`` (needs ``state_path``): stop the daemon there as SIGTERM would
@@ -150,6 +151,7 @@ def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedS
     tick, and let the vehicle carry on: a daemon restart mid-scenario.
     ``bus_interface``: any in-process python-can interface that keeps timestamps
     (``virtual`` works too, at about half the speed: ``benchmarks/bench_hil.py``).
+    ``on_service``: called with each daemon before it runs (to add tick hooks that read it).
     """
     cfg = cfg or config_mod.load()
     plan, _ = config_mod.compile(cfg)
@@ -167,6 +169,8 @@ def closed_loop(scenario: Scenario, cfg: Config | None = None, learned: LearnedS
         svc.tick_hooks.append(ticks)
         if progress is not None:
             svc.tick_hooks.append(lambda t, inp, out: progress(t, end_s))
+        if on_service is not None:
+            on_service(svc)
         return svc
 
     services = [new_service(learned)]

@@ -334,21 +334,23 @@ def test_period1_holds_under_noise_and_shaft_drift_while_period2_drifts():
 
 
 def test_a_noisy_transmission_input_sensor_is_outweighed_by_the_motor_resolver():
-    """w_t = w_m with the transmission clutch locked: N10 on their inverse-variance mean."""
-    # the Hall sensor twice as noisy as the resolver (sigma_t = 0.3, sigma_m = 0.15 rad/s, a
-    # rough road): the default k_m = 0.8 is their inverse-variance weight
+    """w_t = w_m with the transmission clutch locked: N10 on their inverse-variance mean
+    (``w_m_weight``) where the speed noise is white."""
+    # white speed noise, the Hall sensor twice as noisy as the resolver (sigma_t = 0.3,
+    # sigma_m = 0.15 rad/s, a rough road): k_m = 0.8 is their inverse-variance weight
     sigma_t, sigma_m = 0.3, 0.15
-    assert PARAMS_P1.w_m_weight == pytest.approx(sigma_t ** 2 / (sigma_t ** 2 + sigma_m ** 2))
+    k_m = sigma_t ** 2 / (sigma_t ** 2 + sigma_m ** 2)
+    assert PARAMS_P1.w_m_weight == 0.0             # the default: N10 as printed (module doc)
     bus = measure(simulate(1.0), noise_rad_s=sigma_m, trans_in_noise_rad_s=sigma_t, seed=11)
 
     def period_errors(w_m_weight: float) -> np.ndarray:
         _, hist = run(replace(PARAMS_P1, w_m_weight=w_m_weight), bus)
         return np.array([abs(r.dT_e_back_nm / r.dT_e_nom_nm) - 1.0 for r, _, _ in hist if r.accepted])
 
-    printed, fused, motor = period_errors(0.0), period_errors(PARAMS_P1.w_m_weight), period_errors(1.0)
+    printed, fused, motor = period_errors(0.0), period_errors(k_m), period_errors(1.0)
     rms = lambda e: float(np.sqrt(np.mean(e * e)))  # noqa: E731
     print(f"\nper-period |l_k - l| rms: w_t alone {rms(printed):.3f}, "
-          f"k_m = {PARAMS_P1.w_m_weight} {rms(fused):.3f}, w_m alone {rms(motor):.3f}")
+          f"k_m = {k_m} {rms(fused):.3f}, w_m alone {rms(motor):.3f}")
     assert printed.size == fused.size == motor.size == 20
     # the shaft-angle random walk of sigma_t: several % of each change; the mean's noise is
     # sqrt(0.2^2 sigma_t^2 + 0.8^2 sigma_m^2) = 0.45 sigma_t

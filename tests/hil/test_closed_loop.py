@@ -90,18 +90,10 @@ def drives():
     return out
 
 
-# Not met for c = 1.0 on this scenario's seed: l ends at 1.056. The ECUs' phase skew is gone
-# (frames keep their reception time, the speeds are extrapolated to the tick); what is left is
-# the speed sensors' noise integrated over 22 periods: over 20 seeds (offline, the simulator's
-# frame timing) l lands within 0.05 of 1/c with probability about 0.3 (c = 0.7), 0.6 (1.0)
-# and 0.95 (1.5). c = 0.7 and 1.5 pass on this seed (+0.042, +0.023): deterministic, but a
-# change anywhere on the signal path re-draws them.
-NET_TORQUE_XFAIL = pytest.mark.xfail(
-    strict=True, reason="not met: l = 1.056 for c = 1.0 (bound 0.05): speed-sensor noise "
-                        "integrated over 22 periods (N10), see issue 4")
-
-
-@pytest.mark.parametrize("c", [0.7, pytest.param(1.0, marks=NET_TORQUE_XFAIL), 1.5])
+# On this scenario's seed l = 1.447 / 1.010 / 0.680 for c = 0.7 / 1.0 / 1.5; over its seeds 0-9
+# (`python benchmarks/drive_seeds.py`) within 0.05 of 1/c on every one, worst -0.039 / +0.024 /
+# +0.014, the accepted periods' l_k c averaging 1.003 / 1.003 / 1.016.
+@pytest.mark.parametrize("c", [0.7, 1.0, 1.5])
 def test_drive_torque_constant_converges_to_one_over_c(drives, c):
     a = drives[c]
     assert metrics.engagements(a) >= 20

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 from collections import defaultdict
 from importlib import resources
 
@@ -14,6 +15,7 @@ from clutchd.bus.codec import FrameCodec
 from clutchd.bus.e2e import E2E_COUNTER_JUMP, E2E_OK, NO_COUNTER, Protection
 from clutchd.sim.ecus import TxFrame, VirtualVehicle, Wire
 from clutchd.sim.scenario import load_scenario, scenario_with
+from clutchd.sim.sensors import AngleSpeedNoise
 from clutchd.sim.standin import NominalFeedforward, run_open_loop
 
 DBC = cantools.database.load_file(str(resources.files("clutchd") / "data" / "clutchd.dbc"))
@@ -53,20 +55,27 @@ def idle_run():
 
 def test_every_ecu_sends_every_10_ms_with_jitter(idle_run):
     vv, frames = idle_run
+    step_s = vv.plant.dt_s
     by_id = defaultdict(list)
     for fid, data, ts in frames:
         by_id[fid].append(ts)
     assert sorted(by_id) == sorted(DBC.get_message_by_name(n).frame_id for n in ECU_FRAMES)
     for fid, stamps in by_id.items():
         gaps = np.diff(stamps)
-        # 4000 tasks in 40 s, ~2 % lost; a gap is one period +- jitter, or a multiple when lost
+        # 4000 tasks in 40 s, ~2 % lost; a gap is one period +- jitter, or a multiple when lost;
+        # a task runs at the plant step at or after its clock's instant, so where the clock's
+        # error has added up to a step a gap is one step shorter or longer
         assert 3850 < len(stamps) < 3990
         periods = np.round(gaps / 0.01)
         assert set(periods) <= {1.0, 2.0, 3.0, 4.0, 5.0}
-        assert np.all(np.abs(gaps - periods * 0.01) < 0.5e-3)
+        off_grid = gaps - periods * 0.01
+        steps = np.round(off_grid / step_s)
+        assert set(steps) <= {-1.0, 0.0, 1.0} and np.sum(steps != 0) <= 8
+        assert np.all(np.abs(off_grid - steps * step_s) < 0.5e-3)
         single = gaps[periods == 1.0]
         assert abs(single.mean() - 0.01) < 1e-6           # clock errors are tens of ppm
-        assert 1e-4 < single.max() - single.min() < 0.9e-3  # jitter, bounded by the 0.4 ms delay
+        jitter = (off_grid - steps * step_s)[periods == 1.0]
+        assert 1e-4 < jitter.max() - jitter.min() < 0.9e-3  # bounded by the 0.4 ms delay
     assert [ts for _, _, ts in frames] == sorted(ts for _, _, ts in frames)
     assert vv.counters["frames_lost"] > 300
 
@@ -169,3 +178,17 @@ def test_runs_are_deterministic_per_seed():
     other = frames(scenario_with(base, seed=base.seed + 1))
     assert first == again
     assert first != other
+
+
+def test_speed_noise_is_an_angle_sensors():
+    """Each sample's noise has the configured sigma, but its sum (the angle the sensor
+    measured) carries only the two end errors: an integral of the speed does not random-walk."""
+    sigma, n = 2.0, 100_000
+    noise = AngleSpeedNoise(random.Random(7), sigma)
+    x = np.array([noise.draw() for _ in range(n)])
+    assert np.std(x) == pytest.approx(sigma, rel=0.02)
+    assert np.corrcoef(x[:-1], x[1:])[0, 1] == pytest.approx(-0.5, abs=0.02)
+    # partial sums u_k - u_0: over k, the end error's sd sigma/sqrt(2), not sigma sqrt(k)
+    sums = np.cumsum(x)
+    assert np.std(sums) == pytest.approx(sigma / math.sqrt(2.0), rel=0.05)
+    assert np.max(np.abs(sums)) < 6.0 * sigma

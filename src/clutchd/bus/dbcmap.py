@@ -29,7 +29,8 @@ needs frames stamped with their reception time: the frame's own timestamp in a
 replay, the bus's stamp on the loop's clock live (``Clock.frame_time``). On by
 default for the four speeds: N10 needs the motor, transmission input and wheel
 speeds at one instant, and N11's engine inertia term the engine speed with them
-(on the drive cycle, c = 0.7: l 1.504 without it, 1.470 with it, truth 1.429).
+(on the drive scenario, c = 0.7: l 1.728 from 10 accepted periods without it, 1.447 from 22
+with it, truth 1.429: ``benchmarks/drive_seeds.py --seeds 1 --first 3 --config ...``).
 """
 
 from __future__ import annotations

@@ -69,11 +69,15 @@ Departures from the printed paper, and why
   like) and the sampled Newton identity holds exactly (see ``FilteredSignal``).
 * N10 takes the transmission input speed w_t. Every application period has the
   transmission clutch locked (gear held, no shift: the paper's own assumption, N5-N6),
-  so the motor speed w_m measures the same shaft; the sensor noise integrates into the
-  shaft angle (a random walk: the paper's "accumulated by sensor noise"), so N10 uses the
-  inverse-variance mean ``w_s = (1 - k_m) w_t + k_m w_m`` with ``k_m = w_m_weight``
-  (0.8 = sigma_t^2/(sigma_t^2 + sigma_m^2) for a 0.5 rpm resolver and a 1 rpm Hall
-  sensor; 0 gives N10 as printed). The speed checks below still apply to w_t and w_m.
+  so the motor speed w_m measures the same shaft, and N10 may use
+  ``w_s = (1 - k_m) w_t + k_m w_m`` with ``k_m = w_m_weight``. The default is 0, N10 as
+  printed: the motor inverter samples its speed in the task that steps its torque, so
+  w_m's samples sit where the speed's slope changes, and every linear reconstruction
+  of them between frames errs the same way while the torque ramps (the drive scenario's
+  periods, c = 1.0: l_k c 1.043 with k_m = 0.8, 1.011 with 0). A k_m > 0 pays where the
+  speed noise is white, which integrates into the shaft angle as a random walk (the
+  paper's "accumulated by sensor noise"): sigma_t^2/(sigma_t^2 + sigma_m^2) is then the
+  inverse-variance weight. The speed checks below apply to w_t and w_m either way.
 * Added guards the paper leaves implicit: a period is discarded (and counted by reason)
   when a sample inside it is missing or implausible (NaN/inf, ``measurements_valid``
   False, out of range, a speed step no vehicle can make), the gear is not a table gear
@@ -197,9 +201,10 @@ class NetTorqueParams:
                                     "periods are learned from again until one agrees with it")
     observer_uses: Literal["instantaneous", "averaged"] = param(
         "averaged", doc="torque constant handed to the observer: l_hat or l_avg")
-    w_m_weight: float = param(0.8, 0.0, 1.0, "-",
+    w_m_weight: float = param(0.0, 0.0, 1.0, "-",
                               "share k_m of the motor speed in the shaft input speed of N10, "
-                              "w_s = (1 - k_m) w_t + k_m w_m (transmission clutch locked)")
+                              "w_s = (1 - k_m) w_t + k_m w_m (transmission clutch locked; "
+                              "0: N10 as printed, see the module doc)")
     deriv_filter_hz: float = param(5.0, 0.1, 100.0, "Hz",
                                    "w0/(2 pi) of the w0^2/(s+w0)^2 filter on every signal")
     filter_settle_s: float = param(0.3, 0.0, 10.0, "s",

@@ -24,11 +24,15 @@ ECUs and what their 10 ms task does (bus.md frames, DBC signal names):
     ECA_1  clutch actuator CCU_1 timeout -> target 0; PistonPos, PistonPress, OilTemp
     HCU_1  hybrid ctrl     scenario programme (``hcu.py``); ClutchTorqueReq, ClutchModeReq
 
-Each task samples the plant at its start (the last 1 ms plant step), adds the
-sensor noise; the frame is encoded at the DBC's resolution and clamped to its
-range, protected (counter + CRC-8/J1850, ``clutchd.bus.e2e``) and sent after a
-random queueing delay; a few frames are lost (their counter still advances).
-Each ECU's clock runs at its own small ppm error, so frame phases slide.
+Each task runs at the plant step at or after its clock's instant, so what it
+samples and what it commands are the plant's at that instant (a task between two
+steps would read the state of the step before and act from the one after, a
+sub-millisecond skew that the shaft-twist integral of the net-torque estimate
+turns into torque) and adds the sensor noise; the frame is encoded at the DBC's
+resolution and clamped to its range, protected (counter + CRC-8/J1850,
+``clutchd.bus.e2e``) and sent after a random queueing delay; a few frames are lost
+(their counter still advances). Each ECU's clock runs at its own small ppm error,
+so frame phases slide (by whole plant steps).
 Without a ``Wire`` the ECUs still control the vehicle but build no frames
 (plant-only runs, benchmarks).
 """
@@ -47,9 +51,9 @@ from clutchd.bus.e2e import (COUNTER_MODULO, E2E_COUNTER_JUMP, E2E_COUNTER_REPEA
 from clutchd.sim.driveline import Tcu
 from clutchd.sim.engine import RPM_PER_RAD_S, EngineEcu
 from clutchd.sim.hcu import DriveHcu, HcuCommands, IdleSlipHcu
-from clutchd.sim.plant import Plant
+from clutchd.sim.plant import STEP_ROUNDING, Plant
 from clutchd.sim.scenario import Scenario
-from clutchd.sim.sensors import EcuTiming
+from clutchd.sim.sensors import AngleSpeedNoise, EcuTiming
 from clutchd.sim.truth import EngagementCounter, TptmTruth, TruthLog
 
 # Payload signals each ECU fills, in the order its task returns them (bus.md names).
@@ -118,18 +122,22 @@ class Wire:
 class _Task:
     """A periodic ECU task on its own (slightly wrong) clock."""
 
-    __slots__ = ("name", "run", "frame", "period_s", "offset_s", "k")
+    __slots__ = ("name", "run", "frame", "period_s", "offset_s", "step_s", "k")
 
-    def __init__(self, name: str, run, frame: TxFrame | None, period_s: float, timing: EcuTiming) -> None:
+    def __init__(self, name: str, run, frame: TxFrame | None, period_s: float, timing: EcuTiming,
+                 step_s: float) -> None:
         self.name = name
         self.run = run
         self.frame = frame
         self.period_s = period_s * (1.0 + timing.clock_ppm * 1e-6)
         self.offset_s = timing.offset_s
+        self.step_s = step_s
         self.k = 0
 
     def next_time(self) -> float:
-        return self.offset_s + self.k * self.period_s
+        # released by the ECU's clock, run at the plant step at or after it: the values it
+        # samples and the commands it sets are the plant's at that instant, not a step before
+        return math.ceil((self.offset_s + self.k * self.period_s) / self.step_s - STEP_ROUNDING) * self.step_s
 
 
 class VirtualVehicle:
@@ -164,9 +172,14 @@ class VirtualVehicle:
         runs = {"EMS_1": self._ems_task, "MCU_1": self._mcu_task, "TCU_1": self._tcu_task,
                 "ESC_1": self._esc_task, "ECA_1": self._eca_task, "HCU_1": self._hcu_task}
         self._rng = {name: random.Random(f"{seed}:{name}") for name in runs}
+        sn = self.sensors
+        self._eng_speed_noise = AngleSpeedNoise(self._rng["EMS_1"], sn.eng_speed_rpm)
+        self._mot_speed_noise = AngleSpeedNoise(self._rng["MCU_1"], sn.mot_speed_rpm)
+        self._trans_in_speed_noise = AngleSpeedNoise(self._rng["TCU_1"], sn.trans_in_speed_rpm)
+        self._wheel_speed_noise = AngleSpeedNoise(self._rng["ESC_1"], sn.wheel_speed_rpm)
         self._tasks = [_Task(name, run, wire.tx[name] if wire else None, rb.period_s,
-                             rb.timing.get(name, EcuTiming())) for name, run in runs.items()]
-        self._tasks.append(_Task("truth", self._truth_task, None, TRUTH_PERIOD_S, EcuTiming()))
+                             rb.timing.get(name, EcuTiming()), plant.dt_s) for name, run in runs.items()]
+        self._tasks.append(_Task("truth", self._truth_task, None, TRUTH_PERIOD_S, EcuTiming(), plant.dt_s))
         self._events = [(task.next_time(), i) for i, task in enumerate(self._tasks)]
         heapq.heapify(self._events)
         self.t_s = 0.0
@@ -271,7 +284,7 @@ class VirtualVehicle:
         rng, s = self._rng["EMS_1"], self.sensors
         rpm = plant.w_e * RPM_PER_RAD_S
         if rpm > 0.0:
-            rpm += rng.gauss(0.0, s.eng_speed_rpm)
+            rpm += self._eng_speed_noise.draw()
         air = plant.params.engine.air_flow_kg_h(plant.t_ind_nm, plant.w_e) * (1.0 + rng.gauss(0.0, s.air_flow_rel))
         return (rpm, torque_nom, air)
 
@@ -282,7 +295,7 @@ class VirtualVehicle:
         if self.wire is None:
             return None
         rng, s = self._rng["MCU_1"], self.sensors
-        return (plant.w_m * RPM_PER_RAD_S + rng.gauss(0.0, s.mot_speed_rpm),
+        return (plant.w_m * RPM_PER_RAD_S + self._mot_speed_noise.draw(),
                 motor.torque_report_gain * plant.motor_torque_nm + rng.gauss(0.0, s.mot_torque_nm))
 
     def _tcu_task(self, t: float):
@@ -290,8 +303,7 @@ class VirtualVehicle:
         tcu.task(self._period_s, plant.vehicle_speed_kph, self.cmd.shift_inhibit, plant)
         if self.wire is None:
             return None
-        rng = self._rng["TCU_1"]
-        return (plant.w_c * RPM_PER_RAD_S + rng.gauss(0.0, self.sensors.trans_in_speed_rpm),
+        return (plant.w_c * RPM_PER_RAD_S + self._trans_in_speed_noise.draw(),
                 tcu.gear_signal, 1.0 if tcu.shift_active else 0.0)
 
     def _esc_task(self, t: float):
@@ -301,7 +313,8 @@ class VirtualVehicle:
             return None
         s = self.sensors
         rpm = abs(plant.w_w) * RPM_PER_RAD_S
-        rpm = rpm + self._rng["ESC_1"].gauss(0.0, s.wheel_speed_rpm) if rpm >= s.wheel_speed_dropout_rpm else 0.0
+        noise = self._wheel_speed_noise.draw()    # every task: the sequence does not depend on dropouts
+        rpm = rpm + noise if rpm >= s.wheel_speed_dropout_rpm else 0.0
         return (rpm,)
 
     def _eca_task(self, t: float):

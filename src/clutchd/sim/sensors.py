@@ -7,10 +7,20 @@ measured signal gets zero-mean Gaussian noise of the sigma below, and each
 frame a transmit delay (queueing/arbitration jitter), an ECU clock error and
 occasional loss. All random draws come from RNGs seeded from the scenario
 seed and the ECU's name, so a run is reproducible to the bit.
+
+The four speed sensors measure an angle (crank and wheel teeth, the
+transmission's Hall sensor, the motor's resolver) and report its change over
+the task period: their noise is the angle error at the two ends of that
+period, not an error of its own in each sample (``AngleSpeedNoise``). So a
+speed's noise has the sigma below, but its integral over any span carries only
+the two end errors, as the sensor's angle does; white noise of that sigma
+would random-walk in an integral such as the shaft twist of the net-torque
+estimate (N10), which no angle sensor does.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from clutchd.core.schema import param
@@ -37,6 +47,25 @@ class SensorParams:
     piston_pos_mm: float = param(0.005, 0.0, 10.0, "mm")
     piston_press_bar: float = param(0.02, 0.0, 10.0, "bar")
     oil_temp_degc: float = param(0.3, 0.0, 20.0, "degC")
+
+
+class AngleSpeedNoise:
+    """Speed noise of an angle sensor: ``u_k - u_(k-1)`` with ``u_k`` ~ N(0, sigma/sqrt(2)),
+    the angle error at the end of each measured period in speed x period units (module doc):
+    each sample's noise has sd ``sigma``, consecutive ones are correlated -1/2."""
+
+    __slots__ = ("_rng", "_sigma_u", "_u_prev")
+
+    def __init__(self, rng, sigma: float) -> None:
+        self._rng = rng
+        self._sigma_u = sigma / math.sqrt(2.0)
+        self._u_prev = rng.gauss(0.0, self._sigma_u)
+
+    def draw(self) -> float:
+        u = self._rng.gauss(0.0, self._sigma_u)
+        noise = u - self._u_prev
+        self._u_prev = u
+        return noise
 
 
 @dataclass(frozen=True)
