@@ -75,12 +75,13 @@ def _schedule_of_run(soak, run_no: int):
 #   net-torque period with l_k = 2.4 (l 1.0 -> 1.36). The fault cuts one engagement short, which
 #   the independent method's average then weighs in: alpha within 3 %, beta within 0.03 bar.
 # - 40 (drive): a dead bus for 2.8 s; when it came back the hybrid controller asked lock, then
-#   slip, and the engagement began out of the lock transient with T_ec_hat ~290 Nm: alpha 1.03 ->
-#   1.45 before clutchd learned only from engagements entered from a released clutch. Drive's
-#   engagements are 0.4 s slips to synchronise the engine, and how much one of them moves beta
-#   depends on where the run's history left the map (at 334 s one moves it 0.09 bar in the
-#   faulted run, 0.002 in the clean, no fault within 15 s): beta is not compared, alpha within
-#   6 %, l within 0.03 (21 faults, two of the 22 net-torque periods lost).
+#   slip, and the engagement began out of the lock transient with T_ec_hat ~290 Nm: alpha 1.43
+#   against 1.02 without faults before clutchd learned only from engagements entered from a
+#   released clutch (1.07 since). Drive's engagements are 0.4 s slips to synchronise the engine,
+#   and how much one of them moves beta depends on where the run's history left the map (on the
+#   earlier virtual vehicle one at 334 s moved it 0.09 bar in the faulted run, 0.002 in the
+#   clean, no fault within 15 s; now beta ends -0.63 vs -0.47 bar): beta is not compared,
+#   alpha within 6 %, l within 0.03.
 FAULT_RUNS = [  # run, the fault in it that taught, alpha rel. tol., beta tol. (bar), l tol.
     (137, ("enobufs", 61.1, 62.0), 0.03, 0.03, 0.0),
     (40, ("dead", 281.3, 284.2), 0.06, None, 0.03),
