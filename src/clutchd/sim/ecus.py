@@ -28,7 +28,7 @@ Each task runs at the plant step at or after its clock's instant, so what it
 samples and what it commands are the plant's at that instant (a task between two
 steps would read the state of the step before and act from the one after, a
 sub-millisecond skew that the shaft-twist integral of the net-torque estimate
-turns into torque) and adds the sensor noise; the frame is encoded at the DBC's
+turns into torque). It adds the sensor noise; the frame is encoded at the DBC's
 resolution and clamped to its range, protected (counter + CRC-8/J1850,
 ``clutchd.bus.e2e``) and sent after a random queueing delay; a few frames are lost
 (their counter still advances). Each ECU's clock runs at its own small ppm error,
