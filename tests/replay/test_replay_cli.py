@@ -260,3 +260,30 @@ def test_the_adapters_learn_from_the_applied_pressure(tmp_path, can0_log, no_ccu
     with_ccu1, without = summary_of(tmp_path / "a", "can0"), summary_of(tmp_path / "b", "no-ccu1")
     assert with_ccu1["engagements"] > 0 and without["engagements"] > 0
     assert with_ccu1["learned_final"]["rls_x"] != without["learned_final"]["rls_x"]
+
+
+def test_a_stale_logged_command_teaches_nothing(tmp_path, can0_log):
+    """Once the log has carried CCU_1, a span without it is a command that did not reach the
+    clutch (the actuator on its timeout): nothing is learned there nor for the hold-off after,
+    as live when clutchd's sends fail; the same ticks with CCU_1 present are learned from."""
+    cfg = config_mod.load()
+    ccu1 = b" %03X#" % cantools.database.load_file(str(DBC)).get_message_by_name("CCU_1").frame_id
+    lines = can0_log.read_bytes().splitlines(keepends=True)
+    t0 = float(lines[0][1:18])
+    cut_s = (5.0, 6.0)              # inside the synthetic log's slip phase (3-8 s)
+    gapped = tmp_path / "gapped.log"
+    gapped.write_bytes(b"".join(line for line in lines
+                                if not (ccu1 in line and cut_s[0] <= float(line[1:18]) - t0 < cut_s[1])))
+    assert run_cli(can0_log, "--out", tmp_path / "a") == 0
+    assert run_cli(gapped, "--out", tmp_path / "b") == 0
+    full, cut = read_csv(tmp_path / "a" / "can0.csv"), read_csv(tmp_path / "b" / "gapped.csv")
+    # from the first tick CCU_1 is stale to the end of the hold-off after it is back
+    stale_from = cut_s[0] + cfg.validity.timeout_periods * cfg.loop.period_s + cfg.loop.period_s
+    quiet_to = cut_s[1] + cfg.control.tptm.command_holdoff_s
+    window = [k for k, row in enumerate(full) if stale_from <= float(row["t"]) <= quiet_to]
+    assert window and any(full[k]["adapt_active"] == "1" for k in window)
+    assert all(cut[k]["adapt_active"] == "0" for k in window)
+    # learned from before the gap; after it not again in this engagement (none began from a
+    # released clutch since: Controller)
+    assert any(row["adapt_active"] == "1" for row in cut if float(row["t"]) < cut_s[0])
+    assert all(row["adapt_active"] == "0" for row in cut if float(row["t"]) > stale_from)
