@@ -39,7 +39,8 @@ class Pipeline:
         the clutch when it was not clutchd's own, is NaN (clutchd's own command acts)
         unless the plan routes a frame into it: replay of a log with CCU_1 frames.
         ``command_delivered``: the previous tick's command reached the bus (live: the
-        send result; replay has no bus to fail).
+        send result; replay has no bus to fail, and a logged command that goes missing is
+        the Controller's to notice).
         """
         inputs = self.inputs
         self.parser.snapshot(t_s, inputs)

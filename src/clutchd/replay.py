@@ -29,8 +29,7 @@ without CCU_1, clutchd's own command is the one used (``applied_pressure`` then
 equals it). Once the log has carried CCU_1, a tick without a fresh valid one is a
 command that did not reach the clutch, as live when clutchd's sends fail: the
 actuator acted on its own timeout, and nothing is learned then nor for
-``control.tptm.command_holdoff_s`` after (``Pipeline.step``'s ``command_delivered``,
-one tick late: the tick that finds CCU_1 stale has already run on it).
+``control.tptm.command_holdoff_s`` after (the Controller's rule, module doc there).
 
 Timestamps that cannot be right. A frame more than ``max_gap_s`` away from the
 timeline is held until the next frame decides: if that one follows it, the log
@@ -392,8 +391,6 @@ class Replayer:
         self.request = Spans(self.dt_s)
         self._measurements_valid: bool | None = None   # the flags' last values (spans change there)
         self._request_valid: bool | None = None
-        self._command_seen = False       # the log has carried the applied command (CCU_1)
-        self._command_delivered = True   # ... and it was fresh at the last tick (module doc)
         start = self.pipeline.learned_state()
         self.start_engagements, self.start_periods = start.engagements, start.n_periods
         self.learned_start = start
@@ -505,12 +502,9 @@ class Replayer:
 
     def _tick(self, t_us: int) -> None:
         t_s = t_us / US_PER_S
-        out = self.pipeline.step(t_s, self._command_delivered)
+        out = self.pipeline.step(t_s)
         inp = self.pipeline.inputs
         applied = inp.applied_target_pressure_bar   # NaN: none in the log (yet), clutchd's own acts
-        if applied == applied:
-            self._command_seen = True
-        self._command_delivered = applied == applied or not self._command_seen
         if inp.measurements_valid is not self._measurements_valid:
             self._measurements_valid = inp.measurements_valid
             self.measurements.update(inp.measurements_valid, t_s)

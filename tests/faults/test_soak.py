@@ -108,3 +108,6 @@ def test_faults_teach_the_adapters_nothing(cfg, plan, run_no, fault, alpha_rel_t
     if beta_tol_bar is not None:
         assert abs(f.beta_bar - c.beta_bar) <= beta_tol_bar
     assert abs(f.l_hat - c.l_hat) <= l_tol
+    if scenario.name == "idle-slip":
+        # the vehicle stands: no net-torque period may be accepted (run 137 once had one at l_k 2.4)
+        assert f.n_periods == c.n_periods == 0 and f.l_hat == 1.0

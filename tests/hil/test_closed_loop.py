@@ -55,8 +55,8 @@ def test_idle_slip_tracking_converged(idle_long):
     assert converged <= TRACK_CONVERGED_MAX_NM
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: engagements 1-3 already track within 1.7 Nm "
-                   "(alpha adapts inside the first hold), so 30-32 (1.26-1.29 Nm) is only 23-28 % "
+@pytest.mark.xfail(strict=True, reason="not met yet: engagements 1-3 already track within 1.75 Nm "
+                   "(alpha adapts inside the first hold), so 30-32 (1.28-1.30 Nm) is only 22-27 % "
                    "better; see issue 5")
 def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
     _, _, a = idle_long
@@ -67,7 +67,7 @@ def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
 
 @pytest.mark.xfail(strict=True, reason="not met yet: the pack's friction swings 3-7 % within each "
                    "engagement as it heats; worst after engagement 10: independent +14 % alpha / "
-                   "+0.09 bar beta (band and hold see different friction), RLS 4.3 % / 0.066 bar; "
+                   "+0.09 bar beta (band and hold see different friction), RLS 4.3 % / 0.068 bar; "
                    "see issue 5")
 def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long):
     method, _, a = idle_long

@@ -278,7 +278,7 @@ def test_a_stale_logged_command_teaches_nothing(tmp_path, can0_log):
     assert run_cli(gapped, "--out", tmp_path / "b") == 0
     full, cut = read_csv(tmp_path / "a" / "can0.csv"), read_csv(tmp_path / "b" / "gapped.csv")
     # from the first tick CCU_1 is stale to the end of the hold-off after it is back
-    stale_from = cut_s[0] + cfg.validity.timeout_periods * cfg.loop.period_s + cfg.loop.period_s
+    stale_from = cut_s[0] + cfg.validity.timeout_periods * cfg.loop.period_s - 1e-6
     quiet_to = cut_s[1] + cfg.control.tptm.command_holdoff_s
     window = [k for k, row in enumerate(full) if stale_from <= float(row["t"]) <= quiet_to]
     assert window and any(full[k]["adapt_active"] == "1" for k in window)

@@ -14,11 +14,13 @@ adapters hold; the actuator model keeps following p_t), the feedforward goes on.
 An invalid request (or an unusable one: unknown mode, missing or implausible
 torque in slip mode) ramps p_t to the fallback pressure (CTRL_FALLBACK).
 
-The TPTM adapters learn only from an engagement entered from a released clutch
-(SlipDetector.released) with valid measurements and clutchd's commands on the bus
-from then on: the situation the method is made for. One that begins after a fault
-without a release in between (out of a lock transient, an observer restart, an
-actuator that acted on its timeout) says nothing reliable about the map.
+The TPTM adapters learn only where the clutch has been released
+(SlipDetector.released) since the last fault: measurements invalid, or clutchd's
+command not acting (not delivered, or within ``command_holdoff_s`` after; in a
+replay of a log with CCU_1, a tick without a fresh one). An engagement that begins
+after a fault without a release in between (out of a lock transient, an observer
+restart, an actuator that acted on its timeout) says nothing reliable about the
+map; a release seen during the hold-off does not count.
 
 Detection and adaptation use the p_t commanded on the previous tick: that is
 the command acting on the clutch during the interval that ends at this sample.
@@ -71,7 +73,7 @@ class Controller:
 
     __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "adaptation", "feedforward", "out",
                  "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
-                 "_p_applied_max", "_holdoff_ticks", "_since_delivered", "_from_release")
+                 "_p_applied_max", "_holdoff_ticks", "_since_delivered", "_from_release", "_applied_seen")
 
     def __init__(self, params: ControllerParams, dt_s: float, learned: LearnedState | None = None) -> None:
         require(dt_s > 0.0, f"dt_s must be > 0, got {dt_s}")
@@ -96,7 +98,8 @@ class Controller:
         self._p_applied_max = params.gate.p_max_bar
         self._holdoff_ticks = math.ceil(params.tptm.command_holdoff_s / dt_s - 1e-9)
         self._since_delivered = 0        # ticks with clutchd's command on the bus, up to the hold-off
-        self._from_release = False       # valid data and commands on the bus since a released clutch
+        self._from_release = False       # a released clutch since the last fault (module doc)
+        self._applied_seen = False       # an applied target pressure has come with the inputs (replay)
         self._l_used = self.netorque.torque_constant
         self._est_eng_torque = 0.0
         self.out = TickOutputs()
@@ -112,14 +115,20 @@ class Controller:
         # p_t acting on the clutch since the last sample: commanded last tick, or, in an
         # open-loop replay of a log with CCU_1 frames, the one that was on the bus
         p_applied = inp.applied_target_pressure_bar
-        if not 0.0 <= p_applied <= self._p_applied_max:  # NaN: clutchd's own command
+        if 0.0 <= p_applied <= self._p_applied_max:
+            self._applied_seen = True
+            applied_known = True
+        else:
+            # NaN: clutchd's own command, unless the log has carried the command and now has
+            # none fresh: then the actuator was on its own timeout, like a send that failed
             p_applied = self.feedforward.p_bar
+            applied_known = not self._applied_seen
 
         # 2. validity
         measurements_ok = inp.measurements_valid is True
         # the clutch acted on clutchd's command (TptmParams.command_holdoff_s): else the samples
         # say nothing about the map from clutchd's p_t, and must not teach it
-        if inp.command_delivered is not True:
+        if inp.command_delivered is not True or not applied_known:
             self._since_delivered = 0
         elif self._since_delivered <= self._holdoff_ticks:
             self._since_delivered += 1

@@ -54,8 +54,9 @@ class ObserverParams:
     Bandwidth: T_ec_hat lags the true torque by the filter's group delay 2/w0, the
     price of not differentiating w_e. On the virtual vehicle's idle slip ramps
     (30-90 Nm/s) that lag is most of the estimate error (3.6 of 3.9 Nm RMS at
-    2.5 Hz), while the engine speed noise (2 rpm, 10 ms) reaches T_ec_hat as only
-    ~J_e sigma_w sqrt(dt w0^3/4) = 0.2 Nm at 3.5 Hz; hence 3.5 Hz (2.9 Nm RMS).
+    2.5 Hz), while an engine speed noise of 2 rpm every 10 ms, white, reaches T_ec_hat
+    as only ~J_e sigma_w sqrt(dt w0^3/4) = 0.2 Nm at 3.5 Hz (an angle sensor's, as
+    the virtual vehicle's, less); hence 3.5 Hz (3.0 Nm RMS).
     """
 
     bandwidth_hz: float = param(3.5, 0.05, 50.0, "Hz", "w0/(2 pi), or the -3 dB cut-off, see bandwidth_kind")

@@ -25,7 +25,8 @@ torque instead (tptm.py).
 
 ``released``: this tick the clutch is open and slipping with a settled estimate
 (W15 holds, W16 does not, no engagement): the state a slip engagement starts
-from. The controller learns only from engagements entered from it (controller.py).
+from. After a fault the controller learns again only once it has seen one
+(controller.py).
 """
 
 from __future__ import annotations

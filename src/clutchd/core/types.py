@@ -52,7 +52,8 @@ class TickInputs:
     clutch_torque_req_nm: float = NAN     # T_ec target from the hybrid controller
     clutch_mode_req: float = NAN          # MODE_REQ_*
     # The target pressure that actually drove the clutch, when it was not clutchd's own:
-    # replay of a log holding CCU_1 frames (open loop). NaN: adapt on clutchd's own p_t.
+    # replay of a log holding CCU_1 frames (open loop). NaN: adapt on clutchd's own p_t, unless
+    # one has come before: then the command that acted is not known, nothing is learned.
     applied_target_pressure_bar: float = NAN
     # Overall validity decided by the shell's leaky buckets (opendbc style):
     # False freezes estimation/adaptation (measurements) or forces fallback (request).

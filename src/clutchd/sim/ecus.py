@@ -51,7 +51,7 @@ from clutchd.bus.e2e import (COUNTER_MODULO, E2E_COUNTER_JUMP, E2E_COUNTER_REPEA
 from clutchd.sim.driveline import Tcu
 from clutchd.sim.engine import RPM_PER_RAD_S, EngineEcu
 from clutchd.sim.hcu import DriveHcu, HcuCommands, IdleSlipHcu
-from clutchd.sim.plant import STEP_ROUNDING, Plant
+from clutchd.sim.plant import Plant
 from clutchd.sim.scenario import Scenario
 from clutchd.sim.sensors import AngleSpeedNoise, EcuTiming
 from clutchd.sim.truth import EngagementCounter, TptmTruth, TruthLog
@@ -68,6 +68,7 @@ TX_SIGNALS: dict[str, tuple[str, ...]] = {
 COMMAND_FRAME = "CCU_1"
 COMMAND_SIGNALS = ("TargetPistonPress", "TargetSolCurrent")
 TRUTH_PERIOD_S = 0.01
+STEP_ROUNDING = 1e-9   # t/dt of a time on the step grid may come out a hair below the integer
 
 
 class TxFrame:
@@ -134,10 +135,11 @@ class _Task:
         self.step_s = step_s
         self.k = 0
 
-    def next_time(self) -> float:
+    def next_step(self) -> int:
+        """Index of the plant step the next run happens at (its time: index x step_s)."""
         # released by the ECU's clock, run at the plant step at or after it: the values it
         # samples and the commands it sets are the plant's at that instant, not a step before
-        return math.ceil((self.offset_s + self.k * self.period_s) / self.step_s - STEP_ROUNDING) * self.step_s
+        return math.ceil((self.offset_s + self.k * self.period_s) / self.step_s - STEP_ROUNDING)
 
 
 class VirtualVehicle:
@@ -180,7 +182,9 @@ class VirtualVehicle:
         self._tasks = [_Task(name, run, wire.tx[name] if wire else None, rb.period_s,
                              rb.timing.get(name, EcuTiming()), plant.dt_s) for name, run in runs.items()]
         self._tasks.append(_Task("truth", self._truth_task, None, TRUTH_PERIOD_S, EcuTiming(), plant.dt_s))
-        self._events = [(task.next_time(), i) for i, task in enumerate(self._tasks)]
+        # (plant step index, task): an integer index, so that the plant is advanced to exactly
+        # that step however long the run (a time on the grid divided by the step drifts)
+        self._events = [(task.next_step(), i) for i, task in enumerate(self._tasks)]
         heapq.heapify(self._events)
         self.t_s = 0.0
         self._pending: list[tuple[float, int, bytes]] = []
@@ -200,7 +204,7 @@ class VirtualVehicle:
     # -- time line
     def next_event_s(self) -> float:
         """When something next happens on the bus side: an ECU task or a queued frame."""
-        t_next = self._events[0][0]
+        t_next = self._events[0][0] * self.plant.dt_s
         if self._pending:
             t_next = min(t_next, min(p[0] for p in self._pending))
         return t_next
@@ -208,16 +212,19 @@ class VirtualVehicle:
     def step_to(self, t_s: float) -> None:
         """Run every task due at or before ``t_s`` in time order, then integrate to ``t_s``."""
         events, tasks, plant = self._events, self._tasks, self.plant
-        while events[0][0] <= t_s:
-            t_task, i = heapq.heappop(events)
+        dt_s = plant.dt_s
+        last_step = int(t_s / dt_s + STEP_ROUNDING)
+        while events[0][0] <= last_step:
+            step, i = heapq.heappop(events)
             task = tasks[i]
-            plant.advance_to(t_task)
+            plant.advance(step - plant.n_steps)
+            t_task = step * dt_s
             values = task.run(t_task)
             if values is not None and task.frame is not None:
                 self._transmit(task.frame, t_task, values)
             task.k += 1
-            heapq.heappush(events, (task.next_time(), i))
-        plant.advance_to(t_s)
+            heapq.heappush(events, (task.next_step(), i))
+        plant.advance(last_step - plant.n_steps)
         self.t_s = t_s
 
     def _transmit(self, frame: TxFrame, t_task: float, values: Sequence[float]) -> None:

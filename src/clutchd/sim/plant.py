@@ -80,9 +80,6 @@ class PlantParams:
                 f"initial.gear {self.initial.gear} exceeds the {len(self.transmission.ratios)} gears")
 
 
-STEP_ROUNDING = 1e-9   # t/dt of a time on the step grid may come out a hair below the integer
-
-
 def _sgn(x: float, if_zero: float) -> float:
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else if_zero)
 
@@ -167,10 +164,6 @@ class Plant:
         self.tc_capacity_nm = tc_capacity_nm
         self.tc_locked = False
         self.dir_tc = _sgn(self.w_m - self.w_c, 1.0)
-
-    def advance_to(self, t_s: float) -> None:
-        """Integrate up to the last plant step at or before ``t_s``."""
-        self.advance(int(t_s / self.dt_s + STEP_ROUNDING) - self.n_steps)
 
     def advance(self, n: int) -> None:
         """Integrate ``n`` steps; the slow states (heat, friction, touch point, play) are

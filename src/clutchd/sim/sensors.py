@@ -3,7 +3,8 @@
 Quantization is the DBC's: every value is encoded at its signal's resolution
 (EngSpeed 0.25 rpm, PistonPress 0.01 bar, OilTemp 1 degC, ...) and clamped to
 its range, exactly as a real ECU's frame would carry it. On top of that each
-measured signal gets zero-mean Gaussian noise of the sigma below, and each
+measured signal gets zero-mean Gaussian noise of the sigma below (the speeds
+an angle sensor's, see below), and each
 frame a transmit delay (queueing/arbitration jitter), an ECU clock error and
 occasional loss. All random draws come from RNGs seeded from the scenario
 seed and the ECU's name, so a run is reproducible to the bit.
