@@ -20,8 +20,9 @@ instants into clutchd's bus. Prints, and checks against its goal:
     allocated since the window began and still hold. That rises at first, as the
     daemon's long-lived state is replaced by new objects (a few kB), then levels off;
     a leak keeps rising: the slope is fitted over the window's second half. And,
-    between runs (the vehicle's truth log, which grows by design, freed), the RSS,
-    the number of Python objects and of small-object blocks (``sys.getallocatedblocks``).
+    between runs (the vehicle's truth log, which grows by design, freed, and the free heap
+    handed back: ``release_free_heap``), the RSS, the number of Python objects and of
+    small-object blocks (``sys.getallocatedblocks``).
 
     python benchmarks/soak.py              # 1 h simulated (a few minutes)
     python benchmarks/soak.py --hours 24   # the full soak
@@ -30,6 +31,7 @@ instants into clutchd's bus. Prints, and checks against its goal:
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import logging
 import math
@@ -78,6 +80,26 @@ PAGE_BYTES = os.sysconf("SC_PAGE_SIZE")
 def rss_kb() -> float:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * PAGE_BYTES / 1024
+
+
+def _malloc_trim():
+    """glibc's malloc_trim, or None where the C library has none."""
+    try:
+        return ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+MALLOC_TRIM = _malloc_trim()
+
+
+def release_free_heap() -> None:
+    """Hand the allocator's free pages back to the system before the RSS is sampled, so that
+    it shows what is live: the freed truth log of a run and tracemalloc's tables would stay
+    in it as a high-water mark (every RSS step of a 24 h soak came right after a traced run)."""
+    gc.collect()
+    if MALLOC_TRIM is not None:
+        MALLOC_TRIM(0)
 
 
 def daemon_kb() -> float:
@@ -279,7 +301,7 @@ def main() -> int:
               f"beta {learned.beta_bar:+.3f} l {learned.l_hat:.3f}  [{time.monotonic() - wall0:5.0f} s]",
               flush=True)
         del service, injector, watch, link
-        gc.collect()
+        release_free_heap()
         between_h.append(sim_s / 3600.0)
         between_rss_kb.append(rss_kb())
         between_objects.append(len(gc.get_objects()))
@@ -288,8 +310,7 @@ def main() -> int:
     wall_s = time.monotonic() - wall0
     hours = sim_s / 3600.0
     daemon_slope = float(np.median(slopes_kb_h)) if slopes_kb_h else math.nan
-    # the RSS climbs in steps to a high-water mark (the vehicle's truth log is reallocated as it
-    # grows, and the heap keeps the pages) and stays: its slope over the second half of the runs
+    # the RSS fills the caches over the first runs: its slope over the second half of the runs
     half = len(between_rss_kb) // 2
     rss_slope = slope_per_hour(between_h[half:], between_rss_kb[half:])
     # the first two runs (one of each scenario) fill the caches
