@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from clutchd.core.discretize import ticks_covering
 from clutchd.core.feedforward import Feedforward, FallbackParams, FeedforwardParams
 from clutchd.core.gate import GateParams
 from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
@@ -96,7 +97,7 @@ class Controller:
         self._l_min, self._l_max = params.netorque.l_min, params.netorque.l_max
         self._torque_req_max = params.feedforward.torque_abs_max_nm
         self._p_applied_max = params.gate.p_max_bar
-        self._holdoff_ticks = math.ceil(params.tptm.command_holdoff_s / dt_s - 1e-9)
+        self._holdoff_ticks = ticks_covering(params.tptm.command_holdoff_s, dt_s)
         self._since_delivered = 0        # ticks with clutchd's command on the bus, up to the hold-off
         self._from_release = False       # a released clutch since the last fault (module doc)
         self._applied_seen = False       # an applied target pressure has come with the inputs (replay)

@@ -19,11 +19,23 @@ scaled by 2^-s until its 1-norm is below 1/2, where 18 Taylor terms are below
 double-precision round-off (0.5^19/19! ~ 1e-23), then squared s times. For the
 tiny, well-conditioned matrices here that is as accurate as scipy's Pade(13)
 (checked against ``scipy.linalg.expm`` in the tests) and needs no scipy.
+
+``ticks_covering`` turns a duration into the whole ticks that cover it.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+_TICK_ROUNDING = 1e-9       # a duration of whole ticks may divide to a hair above the integer
+
+
+def ticks_covering(duration_s: float, dt_s: float) -> int:
+    """The fewest whole ticks of ``dt_s`` that last at least ``duration_s``."""
+    return math.ceil(duration_s / dt_s - _TICK_ROUNDING)
+
 
 _TAYLOR_TERMS = 18          # terms of exp(X) for ||X||_1 <= 0.5: error < 1e-23
 _SCALED_NORM_MAX = 0.5      # scale X by 2^-s until ||X||_1 <= this

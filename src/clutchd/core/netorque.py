@@ -119,7 +119,7 @@ from typing import Literal
 
 import numpy as np
 
-from clutchd.core.discretize import zoh
+from clutchd.core.discretize import ticks_covering, zoh
 from clutchd.core.schema import param, require, table
 from clutchd.core.types import TickInputs
 
@@ -364,8 +364,8 @@ class NetTorqueEstimator:
         self._periods = tuple(_Period(k) for k in ("period1", "period2")
                               if p.period in (k, "both"))
         self._need_piston = p.period != "period2"
-        self._settle_ticks = math.ceil(p.filter_settle_s / dt_s - 1e-9)
-        self._p1_max_ticks = math.ceil(p.period1_max_s / dt_s - 1e-9)
+        self._settle_ticks = ticks_covering(p.filter_settle_s, dt_s)
+        self._p1_max_ticks = ticks_covering(p.period1_max_s, dt_s)
         self._speed_step_max = p.speed_step_max_rad_s2 * dt_s
         # i_t i_f per gear, index = gear - 1
         self._overall_ratios = tuple(i_t * driveline.final_drive_ratio
