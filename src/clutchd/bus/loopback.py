@@ -20,6 +20,8 @@ from collections import deque
 
 import can
 
+from clutchd.bus.message import received_copy
+
 DEFAULT_QUEUE_FRAMES = 65536
 
 _CHANNELS: dict[str, list["LoopbackBus"]] = {}
@@ -43,10 +45,7 @@ class LoopbackBus(can.BusABC):
         if not self._open:
             raise can.CanOperationError("loopback bus is shut down")
         # One copy per send, shared read-only by the receivers (the sender may reuse msg).
-        copy = can.Message(timestamp=msg.timestamp, arbitration_id=msg.arbitration_id,
-                           is_extended_id=msg.is_extended_id, is_remote_frame=msg.is_remote_frame,
-                           is_error_frame=msg.is_error_frame, dlc=msg.dlc, data=bytes(msg.data),
-                           channel=self.channel, is_rx=True, check=False)
+        copy = received_copy(msg, self.channel)
         for peer in self._peers:
             if peer is self and not self._own:
                 continue

@@ -66,6 +66,7 @@ from typing import Literal
 import can
 
 from clutchd.bus.codec import EXTENDED_FLAG
+from clutchd.bus.message import message
 
 LOG = logging.getLogger(__name__)
 
@@ -308,11 +309,8 @@ class Transmitter:
         if arbitration_id not in self._allowed:
             self.refused += 1
             return False
-        msg = can.Message(
-            timestamp=self._clock() if self._clock is not None else 0.0,
-            arbitration_id=arbitration_id & EXTENDED_ID_MASK,
-            is_extended_id=bool(arbitration_id & EXTENDED_FLAG),
-            data=data)
+        msg = message(self._clock() if self._clock is not None else 0.0, arbitration_id & EXTENDED_ID_MASK,
+                      bool(arbitration_id & EXTENDED_FLAG), data)
         try:
             self.bus.send(msg, timeout=0.0)
         except (can.CanError, OSError) as exc:
