@@ -100,10 +100,15 @@ def _word_table(length: int, first_byte: int, n_bytes: int, keep: int) -> bytes:
     return bytes(low[v & keep & 0xFF] ^ high[(v & keep) >> 8] for v in range(1 << _WORD))
 
 
-def _compile_crc(length: int, seed: int, keep_mask: int) -> Callable[[bytes], int]:
-    """``compute_crc(data)`` for ``length``-byte payloads: the CRC of bus.md over the ID
-    (already in ``seed``, the register after the ID bytes) and ``data`` with the bits
-    outside ``keep_mask`` zeroed. ``data`` must be ``length`` bytes (struct raises otherwise)."""
+def _compile_crc(length: int, seed: int, keep_mask: int) -> tuple[Callable[[bytes], int],
+                                                                   Callable[[bytes, int, int, int], int]]:
+    """``(compute_crc, check)`` for ``length``-byte payloads, generated once.
+
+    ``compute_crc(data)``: the CRC of bus.md over the ID (already in ``seed``, the register
+    after the ID bytes) and ``data`` with the bits outside ``keep_mask`` zeroed.
+    ``check(data, counter, crc, last_counter)``: the receive rule (module doc) with that
+    CRC inlined, one call per received frame (``Protection.check`` documents it).
+    ``data`` must be ``length`` bytes (struct raises otherwise)."""
     words = [(i, min(2, length - i)) for i in range(0, length, 2)]
     namespace: dict[str, object] = {
         "unpack": struct.Struct("<" + "".join("H" if n == 2 else "B" for _, n in words)).unpack}
@@ -112,11 +117,19 @@ def _compile_crc(length: int, seed: int, keep_mask: int) -> Callable[[bytes], in
     # R(seed, d) ^ xorout = R(seed, 0...0) ^ xorout ^ R(0, d)
     constant = _crc8_update(seed, bytes(length)) ^ CRC8_J1850_XOROUT
     names = [f"w{k}" for k in range(len(words))]
-    source = (f"def compute_crc(data):\n"
-              f"    {', '.join(names)}, = unpack(data)\n"
-              f"    return {' ^ '.join(f't{k}[{w}]' for k, w in enumerate(names))} ^ {constant}\n")
+    unpack = f"    {', '.join(names)}, = unpack(data)\n"
+    crc = f"{' ^ '.join(f't{k}[{w}]' for k, w in enumerate(names))} ^ {constant}"
+    source = (f"def compute_crc(data):\n{unpack}    return {crc}\n"
+              f"def check(data, counter, crc, last_counter):\n{unpack}"
+              f"    if {crc} != crc:\n"
+              f"        return {E2E_CRC_ERROR}\n"
+              f"    if counter == last_counter:\n"
+              f"        return {E2E_COUNTER_REPEAT}\n"
+              f"    if last_counter != {NO_COUNTER} and counter != (last_counter + 1) % {COUNTER_MODULO}:\n"
+              f"        return {E2E_COUNTER_JUMP}\n"
+              f"    return {E2E_OK}\n")
     exec(compile(source, "<Protection.compute_crc>", "exec"), namespace)
-    return namespace["compute_crc"]  # type: ignore[return-value]
+    return namespace["compute_crc"], namespace["check"]  # type: ignore[return-value]
 
 
 def e2e_signal_names(frame: str, counter_signal: str = "", crc_signal: str = "") -> tuple[str, str]:
@@ -127,7 +140,7 @@ def e2e_signal_names(frame: str, counter_signal: str = "", crc_signal: str = "")
 class Protection:
     """J1850 counter + CRC of one frame, compiled once (constant ID prefix folded in)."""
 
-    __slots__ = ("frame_id", "length", "counter", "crc", "compute_crc", "_keep_mask", "_clear_mask",
+    __slots__ = ("frame_id", "length", "counter", "crc", "compute_crc", "check", "_keep_mask", "_clear_mask",
                  "_counter_bits", "_crc_bits")
 
     def __init__(self, frame_id: int, length: int, counter: BitField, crc: BitField) -> None:
@@ -142,8 +155,12 @@ class Protection:
         seed = _crc8_update(CRC8_J1850_INIT, (frame_id & 0xFFFF).to_bytes(2, "little"))
         all_bits = (1 << (8 * length)) - 1
         self._keep_mask = all_bits & ~crc.bits_le(crc.mask)
-        # compute_crc(data): CRC of bus.md over the ID and ``data`` with the CRC bits zeroed
-        self.compute_crc: Callable[[bytes], int] = _compile_crc(length, seed, self._keep_mask)
+        # compute_crc(data): CRC of bus.md over the ID and ``data`` with the CRC bits zeroed;
+        # check(data, counter, crc, last_counter): classify a received frame whose counter and
+        # CRC fields hold ``counter``, ``crc`` (``last_counter``: the counter of the last
+        # accepted frame, or NO_COUNTER) as E2E_OK, E2E_CRC_ERROR, E2E_COUNTER_REPEAT or
+        # E2E_COUNTER_JUMP (the module doc's receive rule)
+        self.compute_crc, self.check = _compile_crc(length, seed, self._keep_mask)
         # protect(): the payload without counter and CRC bits, then every counter and CRC
         # value already placed in the payload (tables: one lookup each per frame)
         self._clear_mask = self._keep_mask & ~counter.bits_le(counter.mask)
@@ -162,19 +179,6 @@ class Protection:
         return cls(message.frame_id, message.length,
                    BitField(by_name[counter_name], message.length),
                    BitField(by_name[crc_name], message.length))
-
-    def check(self, data: bytes, counter: int, crc: int, last_counter: int) -> int:
-        """Classify a received frame whose counter and CRC fields hold ``counter``, ``crc``.
-
-        ``last_counter`` is the counter of the last accepted frame, or NO_COUNTER.
-        """
-        if self.compute_crc(data) != crc:
-            return E2E_CRC_ERROR
-        if counter == last_counter:
-            return E2E_COUNTER_REPEAT
-        if last_counter != NO_COUNTER and counter != (last_counter + 1) % COUNTER_MODULO:
-            return E2E_COUNTER_JUMP
-        return E2E_OK
 
     def protect(self, data: bytes, counter: int) -> bytes:
         """``data`` with ``counter`` and the matching CRC written into their fields."""
