@@ -137,7 +137,9 @@ def _fresh(state: _FrameState, t_s: float) -> bool:
 
 
 def _sample_at_tick(state: _FrameState, t_s: float) -> list[float]:
-    """``state.sampled`` = the latest values, the continuous ones moved to the tick ``t_s``; returned.
+    """``state.sampled[i]`` for each continuous signal i (``state.extrapolated``): its latest
+    value moved to the tick ``t_s``; returns ``state.sampled`` (the tick reads the other
+    signals from ``state.values``).
 
     A new frame is one whose ``t_last_s`` differs from the one seen at the previous tick;
     the frame seen then becomes the previous one (t_0, x_0), the new one (t_1, x_1), and
@@ -153,6 +155,7 @@ def _sample_at_tick(state: _FrameState, t_s: float) -> list[float]:
     """
     values = state.values
     x_last, x_prev = state.x_last, state.x_prev
+    sampled = state.sampled
     t_last_s = state.t_last_s
     if t_last_s != state.t_seen_s:
         for i in state.extrapolated:
@@ -160,19 +163,20 @@ def _sample_at_tick(state: _FrameState, t_s: float) -> list[float]:
             x_last[i] = values[i]
         state.t_prev_s = state.t_seen_s
         state.t_seen_s = t_last_s
-    sampled = state.sampled
-    sampled[:] = values
     span_s = t_last_s - state.t_prev_s
-    ahead_s = min(t_s - t_last_s, state.horizon_s)
-    if not (state.min_span_s <= span_s <= state.timeout_s and span_s > 0.0 and ahead_s > 0.0):
-        return sampled
-    gain = ahead_s / span_s
-    for i in state.extrapolated:
-        x_0 = x_prev[i]
-        if x_0 == x_0:
+    ahead_s = t_s - t_last_s
+    if ahead_s > state.horizon_s:
+        ahead_s = state.horizon_s
+    if state.min_span_s <= span_s <= state.timeout_s and span_s > 0.0 and ahead_s > 0.0:
+        gain = ahead_s / span_s
+        for i in state.extrapolated:
+            x_0 = x_prev[i]
             x_1 = x_last[i]
-            # x(t) = x_1 + (x_1 - x_0) (t - t_1) / (t_1 - t_0)
-            sampled[i] = x_1 + (x_1 - x_0) * gain
+            # x(t) = x_1 + (x_1 - x_0) (t - t_1) / (t_1 - t_0), held without a previous value
+            sampled[i] = x_1 + (x_1 - x_0) * gain if x_0 == x_0 else x_1
+    else:
+        for i in state.extrapolated:
+            sampled[i] = values[i]
     return sampled
 
 
@@ -329,10 +333,13 @@ class InputParser:
             if state.extrapolated or k in used:
                 namespace[f"f{k}"] = state
                 lines.append(f"    u{k} = f{k}.valid and t_s - f{k}.t_last_s <= f{k}.timeout_s")
-                lines.append(f"    v{k} = sample(f{k}, t_s)" if state.extrapolated else f"    v{k} = f{k}.values")
+                lines.append(f"    v{k} = f{k}.values")
+                if state.extrapolated:
+                    lines.append(f"    s{k} = sample(f{k}, t_s)")
         local: dict[str, str] = {}
         for n, route in enumerate(plan.inputs):
-            terms = [f"(v{i}[{j}] if u{i} else NAN)" for i, j in route.sources]
+            terms = [f"({'s' if j in self._frames[i].extrapolated else 'v'}{i}[{j}] if u{i} else NAN)"
+                     for i, j in route.sources]
             bus = terms[0] if len(terms) == 1 else f"(0.0 + {' + '.join(terms)}) / {len(terms)}"
             namespace[f"k{n}"], namespace[f"c{n}"] = route.factor, route.offset
             local[route.attr] = f"x{n}"
