@@ -46,7 +46,8 @@ import multiprocessing
 import re
 import signal
 import zlib
-from collections.abc import Callable, Container, Iterator
+from array import array
+from collections.abc import Callable, Container, Iterable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
@@ -284,13 +285,15 @@ def read_log(path: str | Path, wanted: Container[int] | None, channel: str | Non
 
 
 def read_log_prefetched(path: str | Path, wanted: Container[int] | None, channel: str | None,
-                        report: ReadReport, engine: Engine = "auto") -> Iterator[Batch]:
+                        report: ReadReport, engine: Engine = "auto") -> Iterator[Iterable[Frame]]:
     """``read_log`` in a child process: one core reads and parses while the caller replays.
 
-    Same batches and report as ``read_log`` (pickled: floats, ints and bytes
-    cross exactly); parsing a candump line costs more than unpickling its frame,
-    so on a long log this takes the reading off the replay's critical path.
-    Closing the iterator early (Ctrl-C) stops the child.
+    The same frames, batch by batch, and the same report as ``read_log``; each batch an
+    iterable of its frames (not a list). It crosses as columns (times and IDs as arrays,
+    the payloads as a list of bytes: exact), whose unpickling costs the caller a third of
+    a list of tuples'; parsing a candump line costs more than both, so on a long log this
+    takes the reading off the replay's critical path. Closing the iterator early (Ctrl-C)
+    stops the child.
     """
     context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
                                           else "spawn")
@@ -310,7 +313,7 @@ def read_log_prefetched(path: str | Path, wanted: Container[int] | None, channel
             _copy_report(state, report)
             if kind == "done":
                 return
-            yield batch
+            yield zip(*batch)
     finally:
         receiver.close()
         child.join(timeout=1.0)
@@ -335,7 +338,8 @@ def _prefetch_child(sender: Any, path: str | Path, wanted: Container[int] | None
     report = ReadReport(str(path))
     try:
         for batch in read_log(path, wanted, channel, report, engine):
-            sender.send(("batch", batch, report))
+            columns = (array("d", [f[0] for f in batch]), array("q", [f[1] for f in batch]), [f[2] for f in batch])
+            sender.send(("batch", columns, report))
         sender.send(("done", None, report))
     except (BrokenPipeError, OSError):
         pass                                        # the parent stopped reading
