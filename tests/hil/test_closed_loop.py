@@ -57,7 +57,9 @@ def test_idle_slip_tracking_converged(idle_long):
 
 @pytest.mark.xfail(strict=True, reason="not met yet: engagements 1-3 already track within 1.75 Nm "
                    "(alpha adapts inside the first hold), so 30-32 (1.28-1.30 Nm) is only 22-27 % "
-                   "better; see issue 5")
+                   "better. The independent law's gamma / 10 (alpha's time constant ~ one engagement) "
+                   "gives 4.34 -> 1.16 Nm (73 %) but then a 20 % slope error no longer converges in 10 "
+                   "short engagements (tests/core/test_adaptation.py); see issue 5")
 def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
     _, _, a = idle_long
     start = metrics.tracking_rms_nm(a, range(1, 4))
