@@ -86,6 +86,8 @@ MAX_LISTED = 20                # gaps / dropped timestamps listed per log
 ROWS_PER_WRITE = 4096
 PROGRESS_INTERVAL_S = 0.1
 PARALLEL_MIN_BYTES = 16 << 20  # below this, starting helper processes costs more than they save
+IDLE_SAMPLE_S = 0.2            # how long use_helpers watches the CPUs
+HELPERS_MIN_IDLE_CORES = 1.5   # idle CPUs that make room for the replay and its helpers
 _PENDING = -(1 << 62)          # "next tick" while a far-away frame waits for its successor
 APPLIED_OUTPUT = "target_pressure"
 
@@ -689,21 +691,39 @@ class Progress:
             self.stream.flush()
 
 
+def idle_cores(sample_s: float = IDLE_SAMPLE_S) -> float | None:
+    """How many CPUs sat idle over the next ``sample_s`` (Linux ``/proc/stat``), None where
+    that cannot be read. Measured, not the load average: that one lags by a minute and
+    counts the replay itself once it has run for a while."""
+    def idle_and_total() -> tuple[int, int]:
+        with open("/proc/stat", "rb") as f:
+            # cpu  user nice system idle iowait irq softirq steal ... (all CPUs, clock ticks)
+            ticks = [int(v) for v in f.readline().split()[1:9]]
+        return ticks[3] + ticks[4], sum(ticks)
+    try:
+        idle_0, total_0 = idle_and_total()
+        time.sleep(sample_s)
+        idle_1, total_1 = idle_and_total()
+    except (OSError, ValueError, IndexError):
+        return None
+    if total_1 <= total_0:
+        return None
+    return (idle_1 - idle_0) / (total_1 - total_0) * (os.cpu_count() or 1)
+
+
 def use_helpers(path: str | Path) -> bool:
-    """A long log on a machine with a core to spare (1-minute load average): the reading
+    """A long log on a machine with a core to spare beside the replay's own: the reading
     and the CSV formatting then take ~15% off the replay's own process. On a busy
     machine the helpers would only compete with it."""
     if logio.file_size(path) < PARALLEL_MIN_BYTES:
         return False
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count() or 1
-    try:
-        load = os.getloadavg()[0]
-    except OSError:
-        return False
-    return cores - load >= 1.0
+    free = idle_cores()
+    if free is None:
+        try:
+            free = len(os.sched_getaffinity(0)) - os.getloadavg()[0]
+        except (AttributeError, OSError):
+            return False
+    return free >= HELPERS_MIN_IDLE_CORES
 
 
 def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState | None, options: Options,

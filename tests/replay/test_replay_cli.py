@@ -6,6 +6,7 @@ import gzip
 import io
 import json
 import math
+import os
 import sys
 
 import cantools
@@ -251,6 +252,23 @@ def test_helper_processes_for_long_logs_write_the_same_csv(tmp_path, two_channel
     assert (tmp_path / "inline.csv").read_bytes() == (tmp_path / "parallel.csv").read_bytes()
     assert results[0].summary["log"] == results[1].summary["log"]
     assert [r.summary["helper_processes"] for r in results] == [False, True]
+
+
+def test_helpers_only_for_a_long_log_with_a_core_to_spare(tmp_path, monkeypatch):
+    long_log = tmp_path / "long.log"
+    with open(long_log, "wb") as f:
+        f.truncate(replay.PARALLEL_MIN_BYTES)
+    short_log = tmp_path / "short.log"
+    short_log.write_bytes(b"(1.0) can0 100#00\n")
+    for idle, long_ok in ((2.0, True), (1.0, False), (None, None)):
+        monkeypatch.setattr(replay, "idle_cores", lambda idle=idle: idle)
+        assert replay.use_helpers(short_log) is False
+        if long_ok is not None:
+            assert replay.use_helpers(long_log) is long_ok
+    # measured where /proc/stat exists: a number of CPUs, each idle at most all the time
+    monkeypatch.undo()
+    free = replay.idle_cores(0.05)
+    assert free is None or 0.0 <= free <= (os.cpu_count() or 1)
 
 
 def test_the_adapters_learn_from_the_applied_pressure(tmp_path, can0_log, no_ccu1_log):
