@@ -166,7 +166,9 @@ def test_sigstop_sigcont_counts_skipped_ticks_and_withholds_the_watchdog(tmp_pat
     assert proc.returncode == 0, err
     healthy_after_s = 50 * PERIOD_S
     watchdog = sock.times("WATCHDOG=1")
-    assert not [t for t in watchdog if stopped < t < resumed + healthy_after_s - 0.05]
+    # stamped when the test reads them: one read while the daemon was stopped was sent before
+    # the stop (in flight), so the window that counts opens at the resume
+    assert not [t for t in watchdog if resumed < t < resumed + healthy_after_s - 0.05]
     again = min(t for t in watchdog if t > resumed)
     statuses = [m for t, m in sock.messages if m.startswith("STATUS=") and t > resumed + 0.2]
     skipped = status_field(statuses[-1], "skipped")
