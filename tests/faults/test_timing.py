@@ -148,7 +148,6 @@ def test_sigstop_sigcont_counts_skipped_ticks_and_withholds_the_watchdog(tmp_pat
         assert sock.wait_for("WATCHDOG=1", 60.0), "never became healthy"
         time.sleep(0.3)
         proc.send_signal(signal.SIGSTOP)
-        stopped = time.monotonic()
         time.sleep(stop_s)
         proc.send_signal(signal.SIGCONT)
         resumed = time.monotonic()
