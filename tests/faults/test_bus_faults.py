@@ -184,6 +184,7 @@ def test_the_bus_off_model_would_burst_stale_frames_without_clutchd_holding_back
 
 # python-can's Notifier re-raises in its thread after reporting the error: that is the fault
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+@pytest.mark.realtime
 def test_recv_raising_in_the_notifier_thread_is_caught_and_the_reader_restarted(cfg, plan, db):
     """Live mode (python-can Notifier on the virtual bus, real clock): a recv that raises ends
     python-can's reader thread (its asyncio path only reports it); clutchd notices, reopens

@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 from notify_rig import NotifySocket
@@ -41,7 +40,8 @@ def test_no_listening_socket_after_start_status_only_via_sd_notify(tmp_path):
                             stderr=subprocess.PIPE, text=True)
     try:
         assert sock.wait_for("READY=1", 20.0), "not ready"
-        time.sleep(1.2)                                 # a status line or two, a few hundred ticks
+        # running, not only started: a periodic status line has gone out
+        assert sock.wait_for("STATUS=ticks=", 20.0), "no status line"
         inodes = _socket_inodes(proc.pid)
         inet = {name: [row for row in _table(proc.pid, name) if int(row[9]) in inodes]
                 for name in INET_TABLES}

@@ -13,6 +13,7 @@ import sys
 import time
 
 import can
+import pytest
 
 import fault_table as table
 from fault_rig import CCU_1, CCU_2, PERIOD_S, Restbus, ccu_field
@@ -32,6 +33,7 @@ def _spin(seconds: float) -> None:
         pass
 
 
+@pytest.mark.realtime
 def test_cpu_hog_and_blocked_loop_skip_ticks_withhold_the_watchdog_and_resume_without_burst(
         cfg, plan, db, tmp_path, monkeypatch):
     monkeypatch.setenv("WATCHDOG_USEC", str(WATCHDOG_USEC))
@@ -132,6 +134,7 @@ def test_cpu_hog_and_blocked_loop_skip_ticks_withhold_the_watchdog_and_resume_wi
         f"{table.ticks(bursts)}; CCU_2.FaultFlags bit 1"))
 
 
+@pytest.mark.realtime
 def test_sigstop_sigcont_counts_skipped_ticks_and_withholds_the_watchdog(tmp_path):
     """The daemon as a process (``clutchd run``), stopped for 0.5 s with SIGSTOP."""
     conf = tmp_path / "clutchd.yaml"

@@ -8,13 +8,13 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from clutchd import config as config_mod
 from clutchd.core.learned import LearnedState
+from notify_rig import NotifySocket
 
 REPO = Path(__file__).resolve().parents[2]
 CLUTCHD = shutil.which("clutchd", path=str(Path(sys.executable).parent)) or shutil.which("clutchd")
@@ -46,16 +46,20 @@ def test_bad_usage_exits_2():
 
 def test_sigterm_saves_a_valid_learned_values_file_and_exits_0(tmp_path):
     state = tmp_path / "learned.json"
+    sock = NotifySocket(tmp_path / "notify")
     proc = subprocess.Popen([CLUTCHD, "run", "--state", str(state), "--bus", "virtual:sigterm-test"],
+                            env=dict(os.environ, NOTIFY_SOCKET=sock.path),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(2.5)  # start-up (imports) and a few hundred ticks
+        # running (its signal handlers in place), however slow the machine is to start it
+        assert sock.wait_for("STATUS=ticks=", 30.0), "no status line"
         assert proc.poll() is None, proc.stderr.read()
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()
+        sock.close()
     assert proc.returncode == 0, err
     data = json.loads(state.read_text())
     _, reason = LearnedState.from_dict(data, config_mod.Config().control)

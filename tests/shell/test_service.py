@@ -112,6 +112,7 @@ def run_sim(cfg, plan, db, script, until_s):
     return service, restbus, log
 
 
+@pytest.mark.realtime
 def test_rates_and_e2e_in_real_time(cfg, plan, db):
     """Real time on the monotonic clock: CCU_1/CCU_2 at 100 Hz, CCU_3 at 10 Hz, all E2E-valid."""
     daemon_bus, ecu_bus = _buses()
@@ -120,6 +121,7 @@ def test_rates_and_e2e_in_real_time(cfg, plan, db):
     ecu = Ecu(db)
     received: list[can.Message] = []
     duration_s = 2.0
+    span_s: list[float] = []
 
     async def sender():
         t0 = clock.now()
@@ -131,6 +133,7 @@ def test_rates_and_e2e_in_real_time(cfg, plan, db):
                 ecu_bus.send(ecu.message(frame, values))
             while (m := ecu_bus.recv(0)) is not None:
                 received.append(m)
+        span_s.append(clock.now() - t0)
         service.request_stop()
 
     async def main():
@@ -146,11 +149,13 @@ def test_rates_and_e2e_in_real_time(cfg, plan, db):
     for m in received:
         by_id.setdefault(m.arbitration_id, []).append(m)
     n1, n2, n3 = (len(by_id.get(i, [])) for i in (0x200, 0x210, 0x220))
-    # The schedule is 100 Hz: over 2 s, ticks run plus ticks skipped (a loaded machine may
-    # wake late; those are counted, not replayed) make 200 slots. Every tick run sends CCU_1
-    # and CCU_2, every tenth slot CCU_3; the last tick or two may land after the sender left.
+    # The schedule is 100 Hz: ticks run plus ticks skipped (a loaded machine may wake late;
+    # those are counted, not replayed) make one slot per 10 ms of the run, which lasts 2 s
+    # plus however late the sender's last wake-up was. Every tick run sends CCU_1 and CCU_2,
+    # every tenth slot CCU_3; the last tick or two may land after the sender left.
     ran, skipped = service.stats.ticks, service.stats.skipped
-    assert 195 <= ran + skipped <= 202, (ran, skipped)
+    slots_due = span_s[0] / 0.01
+    assert slots_due - 5 <= ran + skipped <= slots_due + 2, (ran, skipped, slots_due)
     assert ran - 2 <= n1 <= ran and ran - 2 <= n2 <= ran, (n1, n2, ran)
     slots = ran + skipped
     assert slots // 10 - skipped - 1 <= n3 <= slots // 10 + 1, (n3, slots, skipped)
