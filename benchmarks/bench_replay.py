@@ -6,9 +6,10 @@ per hour; ``tests/replay/logsynth.py``), then in the same run:
 
   replay      ``clutchd replay``'s per-log function: read, parse, E2E, control
               core, output gate, applied pressure (CCU_1), CSV    goal >= 300x real time
-              (helpers "auto", then once the other choice: reading and CSV formatting
-              in processes beside it, which pay only with a free core; CPU times
-              of both processes are printed, the wall time depends on the load)
+              (helpers "auto", then once the other choice: reading + parser and CSV
+              formatting in processes beside the control core, which pay only with
+              a free core; CPU times of the replay's process and of its helpers are
+              printed, the wall time depends on the load)
   bare loop   python-can's reader + cantools' decode_message of every frame,
               nothing else                                         goal: replay no slower
   readers     python-can's CanutilsLogReader alone, clutchd's candump reader alone

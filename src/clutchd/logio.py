@@ -15,8 +15,7 @@ channels looked up once, ``binascii.unhexlify``, ``float``), about 0.6 us per
 line; a chunk with anything else is read line by line, each problem with its
 line. On well-formed lines it yields exactly what python-can's reader yields
 (``tests/replay/test_replay_logio.py``).
-``engine="python-can"`` uses python-can's reader instead. ``read_log_prefetched``
-runs the reading in a second process, for long logs.
+``engine="python-can"`` uses python-can's reader instead.
 
 A reader only passes on what replay can use: frames of the selected channel
 whose key (``arbitration_id | EXTENDED_FLAG`` for 29-bit IDs, as in
@@ -42,12 +41,9 @@ from __future__ import annotations
 
 import binascii
 import io
-import multiprocessing
 import re
-import signal
 import zlib
-from array import array
-from collections.abc import Callable, Container, Iterable, Iterator
+from collections.abc import Callable, Container, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
@@ -67,7 +63,6 @@ SNIFF_BYTES = 1 << 16          # how much of a file is looked at to recognise it
 SNIFF_LINES = 50
 MAX_LINE_BYTES = 4096          # a longer candump "line" is a bad record (binary junk)
 MAX_PROBLEMS = 20              # problems listed per file (all are counted)
-PIPE_BYTES = 1 << 20           # pipe buffer for the prefetching reader (Linux's default maximum)
 MAX_TIMESTAMP_S = 1e11         # |t| beyond this (year 5138) cannot be a log's time: a bad record
 
 # candump's CAN ID flags (linux/can.h), as python-can's CanutilsLogReader reads them
@@ -111,6 +106,11 @@ class ReadReport:
         self.bad_records += 1
         if len(self.problems) < MAX_PROBLEMS:
             self.problems.append(f"{self.path}:{where}: {message}")
+
+    def copy_from(self, other: ReadReport) -> None:
+        """Take every field of ``other`` (the report of a reading process, sent over)."""
+        for f in fields(ReadReport):
+            setattr(self, f.name, getattr(other, f.name))
 
     def to_dict(self) -> dict[str, Any]:
         top = sorted(self.unknown_ids.items(), key=lambda kv: (-kv[1], kv[0]))
@@ -282,77 +282,6 @@ def read_log(path: str | Path, wanted: Container[int] | None, channel: str | Non
     finally:
         stream.close()
         raw.close()
-
-
-def read_log_prefetched(path: str | Path, wanted: Container[int] | None, channel: str | None,
-                        report: ReadReport, engine: Engine = "auto") -> Iterator[Iterable[Frame]]:
-    """``read_log`` in a child process: one core reads and parses while the caller replays.
-
-    The same frames, batch by batch, and the same report as ``read_log``; each batch an
-    iterable of its frames (not a list). It crosses as columns (times and IDs as arrays,
-    the payloads as a list of bytes: exact), whose unpickling costs the caller a third of
-    a list of tuples'; parsing a candump line costs more than both, so on a long log this
-    takes the reading off the replay's critical path. Closing the iterator early (Ctrl-C)
-    stops the child.
-    """
-    context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
-                                          else "spawn")
-    receiver, sender = context.Pipe(duplex=False)
-    _widen_pipe(sender.fileno())
-    child = context.Process(target=_prefetch_child, args=(sender, path, wanted, channel, engine),
-                            daemon=True)
-    child.start()
-    sender.close()
-    try:
-        while True:
-            try:
-                kind, batch, state = receiver.recv()
-            except EOFError:   # the child died without a word
-                report.ended_early = report.ended_early or "the reading process stopped unexpectedly"
-                return
-            _copy_report(state, report)
-            if kind == "done":
-                return
-            yield zip(*batch)
-    finally:
-        receiver.close()
-        child.join(timeout=1.0)
-        if child.is_alive():
-            child.terminate()
-            child.join()
-
-
-def _widen_pipe(fd: int) -> None:
-    """Let a whole batch sit in the pipe (Linux: F_SETPIPE_SZ), so that the child is not
-    woken once per 64 KiB while the parent reads; elsewhere the default size works too."""
-    try:
-        import fcntl
-        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
-    except (ImportError, OSError):
-        pass
-
-
-def _prefetch_child(sender: Any, path: str | Path, wanted: Container[int] | None, channel: str | None,
-                    engine: Engine) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
-    report = ReadReport(str(path))
-    try:
-        for batch in read_log(path, wanted, channel, report, engine):
-            columns = (array("d", [f[0] for f in batch]), array("q", [f[1] for f in batch]), [f[2] for f in batch])
-            sender.send(("batch", columns, report))
-        sender.send(("done", None, report))
-    except (BrokenPipeError, OSError):
-        pass                                        # the parent stopped reading
-    except Exception as exc:  # noqa: BLE001 - a reader bug must still end the parent's loop
-        report.ended_early = f"the reading process failed: {type(exc).__name__}: {exc}"
-        sender.send(("done", None, report))
-    finally:
-        sender.close()
-
-
-def _copy_report(source: ReadReport, target: ReadReport) -> None:
-    for f in fields(ReadReport):
-        setattr(target, f.name, getattr(source, f.name))
 
 
 def file_size(path: str | Path) -> int:

@@ -2,6 +2,7 @@
 
     frames --update--> InputParser --snapshot--> TickInputs --Controller.step--> TickOutputs
            --OutputGate.apply--> gated TickOutputs --OutputPacker--> CCU_1/2/3 payloads
+           |------------ sample ------------|  |-------------- control --------------|
 
 Pure: time is passed in, nothing here touches a bus, a clock or a file. The
 service adds the python-can transport and the fixed-step schedule around it;
@@ -42,10 +43,20 @@ class Pipeline:
         send result; replay has no bus to fail, and a logged command that goes missing is
         the Controller's to notice).
         """
+        self.sample(t_s, command_delivered)
+        return self.control()
+
+    def sample(self, t_s: float, command_delivered: bool = True) -> TickInputs:
+        """The first half of ``step``: the parser's snapshot into ``inputs`` (reused)."""
         inputs = self.inputs
         self.parser.snapshot(t_s, inputs)
         inputs.command_delivered = command_delivered
-        return self.gate.apply(self.controller.step(inputs))
+        return inputs
+
+    def control(self) -> TickOutputs:
+        """The second half of ``step``: control and gate on ``inputs`` as they stand (replay
+        may run it in another process than ``sample``, on the inputs it sampled)."""
+        return self.gate.apply(self.controller.step(self.inputs))
 
     def learned_state(self) -> LearnedState:
         return self.controller.learned_state()

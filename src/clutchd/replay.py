@@ -37,6 +37,13 @@ has a gap (the ticks inside it are skipped, listed in the summary); if not, the
 held frame's timestamp is corrupt and it is dropped (counted). Frames older than
 the last tick (time going backwards) are fed as they come and counted.
 
+Processes. On a long log with a core to spare (``use_helpers``) the tick's two
+halves run in two processes (``_replay_in_stages``): a forked child reads the
+log and runs the timeline and the parser (``Pipeline.sample``), this process
+runs the control core and the gate (``Pipeline.control``) on the inputs the
+child sampled, sent over in batches, and a third formats the CSV
+(``CsvSink``). The same ticks in the same order: the same CSV, byte for byte.
+
 Several logs in one call are one vehicle history by default: each log is one
 run of the daemon, starting from the learned values the previous one ended with
 (``--independent``: each from the same start, in parallel processes).
@@ -61,9 +68,10 @@ import os
 import pickle
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal, TextIO
 
@@ -84,8 +92,11 @@ DEFAULT_MAX_GAP_S = 5.0
 MAX_SPANS = 1000               # invalid spans kept per log (all are counted)
 MAX_LISTED = 20                # gaps / dropped timestamps listed per log
 ROWS_PER_WRITE = 4096
+TICKS_PER_BATCH = 4096         # ticks per message from the frontend process (replay_log with helpers)
+FORK = "fork"                  # the start method the frontend process needs (it inherits the plan)
+PIPE_BYTES = 1 << 20           # pipe buffer from the frontend process (Linux's default maximum)
 PROGRESS_INTERVAL_S = 0.1
-PARALLEL_MIN_BYTES = 16 << 20  # below this, starting helper processes costs more than they save
+PARALLEL_MIN_BYTES = 8 << 20   # below this (~4 min of log) the helpers and use_helpers' CPU sample cost more than they save
 IDLE_SAMPLE_S = 0.2            # how long use_helpers watches the CPUs
 HELPERS_MIN_IDLE_CORES = 1.5   # idle CPUs that make room for the replay and its helpers
 _PENDING = -(1 << 62)          # "next tick" while a far-away frame waits for its successor
@@ -195,6 +206,11 @@ def applied_pressure_tap(cfg: Config, plan: Plan) -> AppliedPressureTap | None:
 # ------------------------------------------------------------------ the CSV
 
 
+# The summary's keys in the order it is written (Replayer.summary)
+SUMMARY_KEYS = ("ticks", "first_tick_s", "last_tick_s", "duration_s", "log_start_s", "engagements", "periods",
+                "learned_start", "learned_final", "frames_received", "applied_pressure_frames", "counters",
+                "gate", "invalid_spans", "late_frames", "max_late_s", "gaps", "bad_timestamps")
+
 # One tick as the replay hands it over: its CSV_COLUMNS values in that order.
 Row = tuple[float | int | bool, ...]
 
@@ -216,6 +232,23 @@ def _row_function() -> Callable[[float, TickOutputs, TickInputs, float], Row]:
 
 
 _row = _row_function()
+
+
+def _input_codec() -> tuple[Callable[[TickInputs], tuple[Any, ...]], Callable[[TickInputs, tuple[Any, ...]], None]]:
+    """``pack(inp)``: every TickInputs field in a tuple (``t_s`` first); ``load(inp, values)``:
+    back into ``inp``. How a tick's sampled inputs cross from the frontend process to the
+    control process (``replay_log`` with helpers); generated as one tuple of attribute reads
+    and one unpacking into attributes; the source holds only TickInputs field names."""
+    names = [f"inp.{f.name}" for f in fields(TickInputs)]
+    assert names[0] == "inp.t_s"
+    namespace: dict[str, Any] = {}
+    exec(compile(f"def pack(inp):\n    return ({', '.join(names)},)\n"
+                 f"def load(inp, values):\n    {', '.join(names)}, = values\n", "<replay inputs>", "exec"),
+         namespace)
+    return namespace["pack"], namespace["load"]
+
+
+_pack_inputs, _load_inputs = _input_codec()
 
 
 def _needs_indices() -> tuple[tuple[int, ...], tuple[tuple[int, tuple[int, ...]], ...]]:
@@ -346,7 +379,12 @@ class Spans:
         if len(self.spans) < MAX_SPANS:
             self.spans.append([round(start_s, 6), round(end_s, 6)])
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, last_tick_s: float | None = None) -> dict[str, Any]:
+        """The spans; one still open is reported closed at ``last_tick_s`` (if given)."""
+        if self._start_s is not None and last_tick_s is not None:
+            closed = replace(self, spans=list(self.spans))
+            closed.finish(last_tick_s)
+            return closed.to_dict()
         return {"count": self.count, "total_s": round(self.total_s, 6), "spans": self.spans}
 
 
@@ -359,12 +397,19 @@ class Replayer:
     then ``finish()``. ``tick_origin_s``: the time of tick 0 (default: the first
     frame's). ``csv``: where the rows go, or None.
     ``on_tick(t_s, inputs, outputs)`` after every tick (both objects are reused).
+
+    A tick has two halves (``Pipeline.sample`` and ``Pipeline.control``): the frontend
+    (timeline, parser, validity spans) and ``control`` (core, gate, CSV row, hook).
+    ``forward(t_s, inputs)``, if given, takes each sampled tick instead of ``control``:
+    ``replay_log`` with helpers runs the frontend in a process of its own and hands the
+    ticks to ``control_batch`` of a second Replayer that never sees a frame.
     """
 
     def __init__(self, cfg: Config, plan: Plan, learned: LearnedState | None = None,
                  tap: AppliedPressureTap | None = None, csv: CsvSink | None = None,
                  tick_origin_s: float | None = None, max_gap_s: float = DEFAULT_MAX_GAP_S,
-                 on_tick: Callable[[float, TickInputs, TickOutputs], None] | None = None) -> None:
+                 on_tick: Callable[[float, TickInputs, TickOutputs], None] | None = None,
+                 forward: Callable[[float, TickInputs], None] | None = None) -> None:
         self.pipeline = Pipeline(tap.extend(plan) if tap is not None else plan, cfg.validity, cfg.control,
                                  cfg.loop.period_s, learned)
         self.dt_s = cfg.loop.period_s
@@ -373,6 +418,7 @@ class Replayer:
         self.tap = tap
         self.on_tick = on_tick
         self._csv = csv
+        self._emit = forward if forward is not None else self.control
         self._origin_fixed = tick_origin_s is not None
         self.origin_s: float | None = tick_origin_s
         self._next_us = _PENDING     # the first frame waits for the second one (timestamp check)
@@ -504,23 +550,35 @@ class Replayer:
 
     def _tick(self, t_us: int) -> None:
         t_s = t_us / US_PER_S
-        out = self.pipeline.step(t_s)
-        inp = self.pipeline.inputs
-        applied = inp.applied_target_pressure_bar   # NaN: none in the log (yet), clutchd's own acts
+        inp = self.pipeline.sample(t_s)
         if inp.measurements_valid is not self._measurements_valid:
             self._measurements_valid = inp.measurements_valid
             self.measurements.update(inp.measurements_valid, t_s)
         if inp.request_valid is not self._request_valid:
             self._request_valid = inp.request_valid
             self.request.update(inp.request_valid, t_s)
-        if self._csv is not None:
-            self._csv.add(_row(t_s, out, inp, applied if applied == applied else out.target_pressure_bar))
         if self.first_tick_s is None:
             self.first_tick_s = t_s
         self.last_tick_s = t_s
         self.ticks += 1
+        self._emit(t_s, inp)
+
+    def control(self, t_s: float, inp: TickInputs) -> None:
+        """The second half of a tick, on the sampled ``inp`` (``pipeline.inputs``)."""
+        out = self.pipeline.control()
+        applied = inp.applied_target_pressure_bar   # NaN: none in the log (yet), clutchd's own acts
+        if self._csv is not None:
+            self._csv.add(_row(t_s, out, inp, applied if applied == applied else out.target_pressure_bar))
         if self.on_tick is not None:
             self.on_tick(t_s, inp, out)
+
+    def control_batch(self, ticks: Iterable[tuple[Any, ...]]) -> None:
+        """``control`` of ticks sampled elsewhere, each the ``_pack_inputs`` tuple of its inputs."""
+        inp = self.pipeline.inputs
+        control = self.control
+        for values in ticks:
+            _load_inputs(inp, values)
+            control(values[0], inp)
 
     def finish(self, interrupted: bool = False) -> None:
         """Run the ticks up to and including the last frame (unless interrupted)."""
@@ -546,9 +604,25 @@ class Replayer:
 
     # ---------------------------------------------------------------- results
 
-    def summary(self) -> dict[str, Any]:
-        """Engagements, periods, learned values, counters, spans, timeline problems."""
+    def summary(self, frontend: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Engagements, periods, learned values, counters, spans, timeline problems.
+
+        ``frontend``: the ``frontend_summary`` of the process that sampled the ticks, if
+        not this one (this one then holds only the control half's results)."""
+        front = frontend if frontend is not None else self.frontend_summary()
         learned = self.pipeline.learned_state()
+        control = {
+            "engagements": learned.engagements - self.start_engagements,
+            "periods": learned.n_periods - self.start_periods,
+            "learned_start": self.learned_start.to_dict(),
+            "learned_final": learned.to_dict(),
+            "gate": {k: v for k, v in self.pipeline.gate.counters.items() if v},
+        }
+        return {k: control[k] if k in control else front[k] for k in SUMMARY_KEYS}
+
+    def frontend_summary(self) -> dict[str, Any]:
+        """The summary's part the frontend knows: ticks, frames, counters, spans, timeline
+        (a span still open is reported up to the last tick)."""
         parser = self.pipeline.parser
         all_counters = parser.counters()
         # the applied-pressure frame's own counters apart, as "applied:<FRAME>.<counter>"
@@ -565,16 +639,11 @@ class Replayer:
             "first_tick_s": self.first_tick_s, "last_tick_s": self.last_tick_s,
             "duration_s": round(duration_s, 6),
             "log_start_s": self.origin_s,
-            "engagements": learned.engagements - self.start_engagements,
-            "periods": learned.n_periods - self.start_periods,
-            "learned_start": self.learned_start.to_dict(),
-            "learned_final": learned.to_dict(),
             "frames_received": received,
             "applied_pressure_frames": applied.get(f"{self.tap.name}.received", 0) if self.tap is not None else 0,
             "counters": counters,
-            "gate": {k: v for k, v in self.pipeline.gate.counters.items() if v},
-            "invalid_spans": {"measurements": self.measurements.to_dict(),
-                              "request": self.request.to_dict()},
+            "invalid_spans": {"measurements": self.measurements.to_dict(self.last_tick_s),
+                              "request": self.request.to_dict(self.last_tick_s)},
             "late_frames": self.late_frames, "max_late_s": round(self.max_late_s, 6),
             "gaps": {"count": self.n_gaps, "list": self.gaps},
             "bad_timestamps": {"count": self.n_bad_timestamps, "list": self.bad_timestamps},
@@ -644,8 +713,9 @@ class Options:
     engine: logio.Engine = "auto"
     progress: bool = False
     log_command: bool = True       # the log's CCU_1 is the applied pressure (False: --own-command)
-    # read the log and format the CSV in processes beside the replay: "auto" = for logs of
-    # PARALLEL_MIN_BYTES or more while a core is free (use_helpers)
+    # read the log and run the parser, and format the CSV, in processes beside the control
+    # core ("Processes" in the module doc): "auto" = for logs of PARALLEL_MIN_BYTES or more
+    # while a core is free (use_helpers)
     helpers: Literal["auto", "always", "never"] = "auto"
 
 
@@ -713,8 +783,9 @@ def idle_cores(sample_s: float = IDLE_SAMPLE_S) -> float | None:
 
 def use_helpers(path: str | Path) -> bool:
     """A long log on a machine with a core to spare beside the replay's own: the reading
-    and the CSV formatting then take ~15% off the replay's own process. On a busy
-    machine the helpers would only compete with it."""
+    and parsing, and the CSV formatting, then run beside the control core (the replay
+    1.5x faster on two idle cores). On a busy machine the helpers would only compete
+    with it."""
     if logio.file_size(path) < PARALLEL_MIN_BYTES:
         return False
     free = idle_cores()
@@ -736,24 +807,32 @@ def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState 
     csv_path = options.out_dir / f"{out_name}.csv"
     progress = Progress(Path(path).name, options.progress)
     interrupted = False
-    parallel = options.helpers == "always" or (options.helpers == "auto" and use_helpers(path))
+    frontend = None
+    # the stages need the plan in the child as it is here: forked, not pickled
+    parallel = FORK in multiprocessing.get_all_start_methods() and (
+        options.helpers == "always" or (options.helpers == "auto" and use_helpers(path)))
     csv = CsvSink(csv_path, in_child=parallel)
     try:
         replayer = Replayer(cfg, plan, learned, tap, csv, max_gap_s=options.max_gap_s)
-        read = logio.read_log_prefetched if parallel else logio.read_log
         try:
-            for batch in read(path, used_keys(plan, tap), options.channel, report, options.engine):
-                replayer.feed(batch)
-                progress.update(report.bytes_read, report.bytes_total, replayer.last_tick_s)
-        except KeyboardInterrupt:
-            interrupted = True
+            if parallel:
+                frontend, interrupted = _replay_in_stages(path, cfg, plan, tap, options, replayer, report,
+                                                          progress)
+            else:
+                try:
+                    for batch in logio.read_log(path, used_keys(plan, tap), options.channel, report,
+                                                options.engine):
+                        replayer.feed(batch)
+                        progress.update(report.bytes_read, report.bytes_total, replayer.last_tick_s)
+                except KeyboardInterrupt:
+                    interrupted = True
+                replayer.finish(interrupted)
         finally:
             progress.close()
-        replayer.finish(interrupted)
     finally:
         csv.close()
     wall_s = time.perf_counter() - t0
-    summary = replayer.summary()
+    summary = replayer.summary(frontend)
     summary["log"] = report.to_dict()
     summary["csv"] = str(csv_path)
     summary["columns"] = CSV_UNITS
@@ -765,13 +844,95 @@ def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState 
     summary["applied_pressure_source"] = (
         f"log ({tap.name})" if tap is not None and summary["applied_pressure_frames"] else
         "clutchd's own command" + ("" if options.log_command else " (--own-command)"))
-    if options.plot and not interrupted and replayer.ticks:
+    if options.plot and not interrupted and summary["ticks"]:
         summary["plot"] = plot_csv(csv_path, options.out_dir / f"{out_name}.png", Path(path).name)
     with open(options.out_dir / f"{out_name}.summary.json", "w", encoding="utf-8") as f:
         json.dump(summary, f, indent=1, allow_nan=False, default=str)
         f.write("\n")
     return LogResult(str(path), summary, replayer.pipeline.learned_state(), interrupted, channel=options.channel,
-                     replayed=not report.unreadable and replayer.ticks > 0)
+                     replayed=not report.unreadable and summary["ticks"] > 0)
+
+
+def _replay_in_stages(path: str | Path, cfg: Config, plan: Plan, tap: AppliedPressureTap | None,
+                      options: Options, control: Replayer, report: logio.ReadReport,
+                      progress: Progress) -> tuple[dict[str, Any] | None, bool]:
+    """``replay_log``'s two halves in two processes: a forked child reads the log and runs
+    the frontend (timeline, parser, validity: ``Replayer`` with ``forward``), ``control``
+    here runs the core, the gate and the CSV rows on the ticks it sampled, batch by batch.
+    The same ticks in the same order as one process: the same CSV, byte for byte.
+
+    Returns (the frontend summary as of the last batch run here, interrupted). Ctrl-C
+    stops at a batch boundary, so that summary and the CSV end at the same tick."""
+    receiver, sender = multiprocessing.get_context(FORK).Pipe(duplex=False)
+    _widen_pipe(sender.fileno())
+    child = multiprocessing.get_context(FORK).Process(
+        target=_frontend_child, args=(sender, path, cfg, plan, tap, options), daemon=True)
+    child.start()
+    sender.close()
+    interrupts: list[int] = []
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, lambda signum, _: interrupts.append(signum)) if in_main else None
+    frontend = None
+    try:
+        while not interrupts:
+            try:
+                kind, ticks, front, state = receiver.recv()
+            except EOFError:   # the child died without a word
+                report.ended_early = report.ended_early or "the replay's reading process stopped unexpectedly"
+                break
+            report.copy_from(state)
+            if kind == "failed":
+                raise RuntimeError(f"the replay's reading process failed: {ticks}")
+            control.control_batch(ticks)
+            frontend = front
+            progress.update(report.bytes_read, report.bytes_total, front["last_tick_s"])
+            if kind == "done":
+                break
+    finally:
+        if in_main:
+            signal.signal(signal.SIGINT, previous)
+        receiver.close()
+        child.join(timeout=1.0)
+        if child.is_alive():
+            child.terminate()
+            child.join()
+    return frontend, bool(interrupts)
+
+
+def _widen_pipe(fd: int) -> None:
+    """Let a whole batch sit in the pipe (Linux: F_SETPIPE_SZ), so that the child is not
+    woken once per 64 KiB while the parent reads; elsewhere the default size works too."""
+    try:
+        import fcntl
+        fcntl.fcntl(fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), PIPE_BYTES)
+    except (ImportError, OSError):
+        pass
+
+
+def _frontend_child(sender: Any, path: str | Path, cfg: Config, plan: Plan, tap: AppliedPressureTap | None,
+                    options: Options) -> None:
+    """The frontend half of ``_replay_in_stages``: sends ("ticks" | "done", packed ticks,
+    frontend summary, read report) every TICKS_PER_BATCH ticks and at the end."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's: it stops reading
+    report = logio.ReadReport(str(path))
+    ticks: list[tuple[Any, ...]] = []
+    append = ticks.append
+    frontend = Replayer(cfg, plan, None, tap, None, max_gap_s=options.max_gap_s,
+                        forward=lambda t_s, inp: append(_pack_inputs(inp)))
+    try:
+        for batch in logio.read_log(path, used_keys(plan, tap), options.channel, report, options.engine):
+            frontend.feed(batch)
+            if len(ticks) >= TICKS_PER_BATCH:
+                sender.send(("ticks", ticks, frontend.frontend_summary(), report))
+                ticks.clear()
+        frontend.finish()
+        sender.send(("done", ticks, frontend.frontend_summary(), report))
+    except BrokenPipeError:
+        pass                                        # the parent stopped reading (Ctrl-C)
+    except Exception as exc:  # noqa: BLE001 - a bug here must end the parent's loop with its message
+        sender.send(("failed", f"{type(exc).__name__}: {exc}", None, report))
+    finally:
+        sender.close()
 
 
 def missing_inputs(plan: Plan, summary: dict[str, Any]) -> dict[str, list[str]]:

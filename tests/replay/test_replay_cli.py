@@ -6,7 +6,9 @@ import gzip
 import io
 import json
 import math
+import multiprocessing
 import os
+import signal
 import sys
 
 import cantools
@@ -242,16 +244,61 @@ def test_a_file_that_is_not_a_log_is_reported_and_the_others_replayed(tmp_path, 
     assert math.isfinite(summary_of(tmp_path, "can0")["duration_s"])
 
 
-def test_helper_processes_for_long_logs_write_the_same_csv(tmp_path, two_channel_log):
+@pytest.fixture(scope="module")
+def long_log(synth_dir):
+    """90 s of can0 and can1: two batches and more of the frontend process's ticks, with
+    EMS_1 silent for 3 s (an invalid span) and a flipped payload digit every 997 lines."""
+    path = synth_dir / "long.log"
+    synth_log(path, 90.0, noise_channel=True)
+    lines = path.read_bytes().splitlines(keepends=True)
+    t0 = float(lines[0][1:lines[0].index(b")")])
+    kept = []
+    for n, line in enumerate(lines):
+        if 20.0 <= float(line[1:line.index(b")")]) - t0 < 23.0 and b" can0 100#" in line:
+            continue
+        if n % 997 == 0:
+            line = line[:-2] + (b"0" if line[-2:-1] != b"0" else b"1") + b"\n"
+        kept.append(line)
+    path.write_bytes(b"".join(kept))
+    return path
+
+
+def _replay_long(log, out_dir, name, helpers):
     cfg = config_mod.load()
     plan, _ = config_mod.compile(cfg)
-    results = []
-    for name, helpers in (("inline", "never"), ("parallel", "always")):
-        options = replay.Options(out_dir=tmp_path, channel="can0", helpers=helpers)
-        results.append(replay.replay_log(two_channel_log, cfg, plan, None, options, name))
-    assert (tmp_path / "inline.csv").read_bytes() == (tmp_path / "parallel.csv").read_bytes()
-    assert results[0].summary["log"] == results[1].summary["log"]
-    assert [r.summary["helper_processes"] for r in results] == [False, True]
+    return replay.replay_log(log, cfg, plan, None, replay.Options(out_dir=out_dir, channel="can0", helpers=helpers),
+                             name)
+
+
+def test_the_frontend_process_gives_the_same_csv_summary_and_learned_values(tmp_path, long_log):
+    inline, staged = (_replay_long(long_log, tmp_path, name, name) for name in ("never", "always"))
+    assert (tmp_path / "never.csv").read_bytes() == (tmp_path / "always.csv").read_bytes()
+    assert staged.summary["helper_processes"] and not inline.summary["helper_processes"]
+    own = {"wall_s", "speed_x_real_time", "helper_processes", "csv"}
+    a, b = ({k: v for k, v in r.summary.items() if k not in own} for r in (inline, staged))
+    assert a == b and inline.learned == staged.learned
+    # what was compared: ticks of several batches, an invalid span, bad CRCs counted
+    assert a["ticks"] > 2 * replay.TICKS_PER_BATCH
+    assert a["invalid_spans"]["measurements"]["count"] >= 1
+    assert a["counters"]["EMS_1.crc_error"] > 0
+
+
+def test_ctrl_c_with_the_frontend_process_stops_after_a_whole_batch(tmp_path, long_log, monkeypatch):
+    _replay_long(long_log, tmp_path, "full", "never")
+    real = replay.Replayer.control_batch
+
+    def then_ctrl_c(self, ticks):
+        real(self, ticks)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(replay.Replayer, "control_batch", then_ctrl_c)
+    cut = _replay_long(long_log, tmp_path, "cut", "always")
+    rows = (tmp_path / "cut.csv").read_bytes()
+    n_rows = rows.count(b"\n") - 1
+    assert cut.interrupted and cut.summary["interrupted"]
+    assert replay.TICKS_PER_BATCH <= n_rows == cut.summary["ticks"] < 9000
+    assert (tmp_path / "full.csv").read_bytes().startswith(rows)      # the same ticks, cut at a row
+    assert multiprocessing.active_children() == []
 
 
 def test_helpers_only_for_a_long_log_with_a_core_to_spare(tmp_path, monkeypatch):

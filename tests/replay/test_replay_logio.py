@@ -174,21 +174,6 @@ def test_channel_names_match_python_cans_numbering():
     assert channel_matcher(None)("anything")
 
 
-def test_the_prefetching_reader_gives_the_same_batches_and_report(two_channel_log):
-    import multiprocessing
-
-    from clutchd.logio import ReadReport, read_log, read_log_prefetched
-    inline, child = ReadReport(str(two_channel_log)), ReadReport(str(two_channel_log))
-    a = list(read_log(two_channel_log, {0x100, 0x200}, "can0", inline))
-    b = [list(batch) for batch in read_log_prefetched(two_channel_log, {0x100, 0x200}, "can0", child)]
-    assert a == b and inline == child and inline.frames == 1600
-    # stopping early (Ctrl-C in the replay) ends the reading process
-    batches = read_log_prefetched(two_channel_log, None, None, ReadReport(str(two_channel_log)))
-    next(batches)
-    batches.close()
-    assert multiprocessing.active_children() == []
-
-
 def _read_with(monkeypatch, path, wanted, channel, whole_chunks: bool):
     """iter_frames with small chunks, the whole-chunk path on or off; (frames, report, chunks it read)."""
     read = []
