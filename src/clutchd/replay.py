@@ -96,7 +96,8 @@ TICKS_PER_BATCH = 4096         # ticks per message from the frontend process (re
 FORK = "fork"                  # the start method the frontend process needs (it inherits the plan)
 PIPE_BYTES = 1 << 20           # pipe buffer from the frontend process (Linux's default maximum)
 PROGRESS_INTERVAL_S = 0.1
-PARALLEL_MIN_BYTES = 8 << 20   # below this (~4 min of log) the helpers and use_helpers' CPU sample cost more than they save
+# below this (~4 min of log) the helper processes and use_helpers' CPU sample cost more than they save
+PARALLEL_MIN_BYTES = 8 << 20
 IDLE_SAMPLE_S = 0.2            # how long use_helpers watches the CPUs
 HELPERS_MIN_IDLE_CORES = 1.5   # idle CPUs that make room for the replay and its helpers
 _PENDING = -(1 << 62)          # "next tick" while a far-away frame waits for its successor
