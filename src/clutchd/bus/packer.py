@@ -10,7 +10,8 @@ counter) wraps around modulo its range instead.
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
+from typing import Any
 
 from clutchd.bus.dbcmap import Plan, TxFrame
 from clutchd.bus.e2e import COUNTER_MODULO
@@ -43,46 +44,52 @@ class OutputPacker:
 
     def __init__(self, plan: Plan) -> None:
         states = [_TxState(f) for f in plan.tx_frames]
-        self._fast = tuple(s for s in states if not s.frame.slow)
-        self._slow = tuple(s for s in states if s.frame.slow)
+        self._fast = tuple(_compile_pack(s) for s in states if not s.frame.slow)
+        self._slow = tuple(_compile_pack(s) for s in states if s.frame.slow)
         self._states = tuple(states)
 
     def pack_fast(self, out: TickOutputs) -> list[tuple[int, bytes]]:
         """``[(frame key, payload)]`` of the frames sent every tick."""
-        return [self._pack(s, out) for s in self._fast]
+        return [pack(out) for pack in self._fast]
 
     def pack_slow(self, out: TickOutputs) -> list[tuple[int, bytes]]:
         """``[(frame key, payload)]`` of the frames sent every ``loop.ccu3_every`` ticks."""
-        return [self._pack(s, out) for s in self._slow]
-
-    @staticmethod
-    def _pack(state: _TxState, out: TickOutputs) -> tuple[int, bytes]:
-        values = state.values
-        for attr, index, factor, offset, lo, hi, wrap_steps, resolution in state.routes:
-            # bus = (internal - offset) / factor  (inverse of dbcmap's conversion)
-            value = (getattr(out, attr) - offset) / factor
-            if not math.isfinite(value):
-                value = state.safe[index]
-                state.non_finite += 1
-            elif wrap_steps:
-                value = lo + (round((value - lo) / resolution) % wrap_steps) * resolution
-            elif value < lo:
-                value = lo
-                state.clamped += 1
-            elif value > hi:
-                value = hi
-                state.clamped += 1
-            values[index] = value
-        data = state.encode(values)
-        protection = state.protection
-        if protection is not None:
-            data = protection.protect(data, state.counter)
-            # counter: +1 modulo 16 per frame sent (bus.md)
-            state.counter = (state.counter + 1) % COUNTER_MODULO
-        state.packed += 1
-        return state.frame.key, data
+        return [pack(out) for pack in self._slow]
 
     def counters(self) -> dict[str, int]:
         """``{"<FRAME>.packed" / ".non_finite" / ".clamped": n}``."""
         return {f"{s.frame.name}.{name}": getattr(s, name)
                 for s in self._states for name in PACKER_COUNTER_NAMES}
+
+
+def _compile_pack(state: _TxState) -> Callable[[TickOutputs], tuple[int, bytes]]:
+    """``pack(out) -> (frame key, payload)`` of one frame, generated once as straight-line
+    code per output (the module doc's rules), encoded, counter and CRC applied. The source
+    holds only TickOutputs attribute names (dbcmap's OUTPUTS table) and generated names."""
+    protection = state.protection
+    namespace: dict[str, Any] = {"state": state, "values": state.values, "safe": state.safe,
+                                 "encode": state.encode, "key": state.frame.key,
+                                 "protect": protection.protect if protection is not None else None}
+    lines = ["def pack(out):"]
+    for n, (attr, index, factor, offset, lo, hi, wrap_steps, resolution) in enumerate(state.routes):
+        namespace.update({f"o{n}": offset, f"k{n}": factor, f"lo{n}": lo, f"hi{n}": hi, f"r{n}": resolution})
+        # bus = (internal - offset) / factor  (inverse of dbcmap's conversion)
+        lines += [f"    v = (out.{attr} - o{n}) / k{n}",
+                  "    if v - v != 0.0:   # NaN or infinite",
+                  f"        v = safe[{index}]",
+                  "        state.non_finite += 1"]
+        if wrap_steps:
+            lines += ["    else:",
+                      f"        v = lo{n} + (round((v - lo{n}) / r{n}) % {wrap_steps}) * r{n}"]
+        else:
+            lines += [f"    elif v < lo{n}:", f"        v = lo{n}", "        state.clamped += 1",
+                      f"    elif v > hi{n}:", f"        v = hi{n}", "        state.clamped += 1"]
+        lines.append(f"    values[{index}] = v")
+    lines.append("    data = encode(values)")
+    if protection is not None:
+        # counter: +1 modulo 16 per frame sent (bus.md)
+        lines += ["    data = protect(data, state.counter)",
+                  f"    state.counter = (state.counter + 1) % {COUNTER_MODULO}"]
+    lines += ["    state.packed += 1", "    return key, data"]
+    exec(compile("\n".join(lines) + "\n", f"<OutputPacker.pack {state.frame.name}>", "exec"), namespace)
+    return namespace["pack"]  # type: ignore[no-any-return]

@@ -42,8 +42,9 @@ from __future__ import annotations
 import heapq
 import math
 import random
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from importlib import resources
+from typing import Any
 
 from clutchd.bus.codec import FrameCodec, load_database
 from clutchd.bus.e2e import (COUNTER_MODULO, E2E_COUNTER_JUMP, E2E_COUNTER_REPEAT, E2E_CRC_ERROR, NO_COUNTER,
@@ -72,9 +73,12 @@ STEP_ROUNDING = 1e-9   # t/dt of a time on the step grid may come out a hair bel
 
 
 class TxFrame:
-    """One frame an ECU sends: codec, E2E protection and its counter, compiled once."""
+    """One frame an ECU sends: codec, E2E protection and its counter, compiled once.
 
-    __slots__ = ("frame_id", "codec", "protection", "counter", "ranges")
+    ``build(values) -> payload``: the values clamped to the DBC ranges, encoded (quantized),
+    counter + CRC applied; generated once as straight-line code for the frame's signals."""
+
+    __slots__ = ("frame_id", "codec", "protection", "counter", "ranges", "build")
 
     def __init__(self, codec: FrameCodec, protection: Protection | None, frame_id: int) -> None:
         self.frame_id = frame_id
@@ -82,15 +86,19 @@ class TxFrame:
         self.protection = protection
         self.counter = 0
         self.ranges = codec.ranges
-
-    def build(self, values: Sequence[float]) -> bytes:
-        """Clamp to the DBC ranges, encode (quantize), apply counter + CRC."""
-        clamped = [lo if v < lo else (hi if v > hi else v) for v, (lo, hi) in zip(values, self.ranges)]
-        data = self.codec.encode(clamped)
-        if self.protection is not None:
-            data = self.protection.protect(data, self.counter)
-        self.counter = (self.counter + 1) % COUNTER_MODULO
-        return data
+        namespace: dict[str, Any] = {"frame": self, "encode": codec.encode,
+                                     "protect": protection.protect if protection is not None else None}
+        clamped = []
+        for n, (lo, hi) in enumerate(self.ranges):
+            namespace[f"lo{n}"], namespace[f"hi{n}"] = lo, hi
+            clamped.append(f"(lo{n} if v{n} < lo{n} else (hi{n} if v{n} > hi{n} else v{n}))")
+        names = "".join(f"v{n}, " for n in range(len(self.ranges)))
+        source = [f"def build(values):\n    {names}= values\n    data = encode([{', '.join(clamped)}])\n"]
+        if protection is not None:
+            source.append("    data = protect(data, frame.counter)\n")
+        source.append(f"    frame.counter = (frame.counter + 1) % {COUNTER_MODULO}\n    return data\n")
+        exec(compile("".join(source), "<TxFrame.build>", "exec"), namespace)
+        self.build: Callable[[Sequence[float]], bytes] = namespace["build"]
 
 
 class Wire:
