@@ -874,6 +874,7 @@ def _replay_in_stages(path: str | Path, cfg: Config, plan: Plan, tap: AppliedPre
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, lambda signum, _: interrupts.append(signum)) if in_main else None
     frontend = None
+    done = False
     try:
         while not interrupts:
             try:
@@ -887,17 +888,18 @@ def _replay_in_stages(path: str | Path, cfg: Config, plan: Plan, tap: AppliedPre
             control.control_batch(ticks)
             frontend = front
             progress.update(report.bytes_read, report.bytes_total, front["last_tick_s"])
-            if kind == "done":
+            done = kind == "done"
+            if done:
                 break
     finally:
         if in_main:
-            signal.signal(signal.SIGINT, previous)
+            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
         receiver.close()
         child.join(timeout=1.0)
         if child.is_alive():
             child.terminate()
             child.join()
-    return frontend, bool(interrupts)
+    return frontend, bool(interrupts) and not done
 
 
 def _widen_pipe(fd: int) -> None:
