@@ -67,10 +67,13 @@ def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: the pack's friction swings 3-7 % within each "
-                   "engagement as it heats; worst after engagement 10: independent +14 % alpha / "
-                   "+0.09 bar beta (band and hold see different friction), RLS 4.3 % / 0.068 bar; "
-                   "see issue 5")
+@pytest.mark.xfail(strict=True, reason="not met yet: worst after engagement 10 independent 14.4 % "
+                   "alpha / 0.087 bar beta, RLS 4.3 % / 0.068. Two causes, measured apart on this "
+                   "scenario: with a constant clutch and an exact engine torque both meet it (RLS "
+                   "0.7 % / 0.038, independent 1.7 % / 0.017); the EMS map error (2 % and 1 Nm, "
+                   "periods 173 s / 61 s) goes straight into the forward estimate (RLS 2.4 % / 0.067 "
+                   "on a constant clutch); the pack's friction swings 3-7 % within an engagement as it "
+                   "heats (independent 11.8 % / 0.083 with an exact engine torque); see issue 5")
 def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long):
     method, _, a = idle_long
     worst_a = worst_b = 0.0
