@@ -13,7 +13,8 @@ per hour; ``tests/replay/logsynth.py``), then in the same run:
   bare loop   python-can's reader + cantools' decode_message of every frame,
               nothing else                                         goal: replay no slower
   readers     python-can's CanutilsLogReader alone, clutchd's candump reader alone
-  breakdown   where replay's time goes, per component, measured on the first
+  breakdown   where replay's time goes, per component and the process it runs in
+              with helpers, measured in one process on the first
               ``--breakdown-minutes`` with timing wrappers (their own cost subtracted)
   real log    frames per second replayed on shared/data/real's RAV4 log (if present)
 
@@ -46,6 +47,8 @@ from clutchd import config as config_mod  # noqa: E402
 from clutchd import logio, replay  # noqa: E402
 
 GOAL_X_REAL_TIME = 300.0
+# replay's processes with helpers (replay._replay_in_stages, CsvSink)
+FRONTEND, CONTROL, WRITER = "frontend process", "control (replay's own)", "CSV writer"
 REAL_DIR = (ROOT / ".." / "shared" / "data" / "real").resolve()
 
 
@@ -165,27 +168,30 @@ def breakdown(path: Path, cfg, plan) -> None:
     t_metered, ticks, m = run(True)
     nets = {k: v.net_s() for k, v in m.items()}
     wrappers_s = sum(v.calls for v in m.values()) * Meter.outer_s
+    # (label, seconds, count, unit, the process it runs in with helpers: replay's stages)
     rows = [
-        ("read + parse the log (logio)", t_read, frames, "frame"),
-        ("parser.update (decode, E2E, bucket)", nets["update"], frames, "frame"),
-        ("parser.snapshot (+ applied pressure)", nets["snapshot"], ticks, "tick"),
-        ("controller.step (core)", nets["step"], ticks, "tick"),
-        ("gate.apply", nets["gate"], ticks, "tick"),
-        ("CSV formatting (writer process if long)", nets["csv"], ticks, "tick"),
-        ("replay's own loop (timeline, dispatch)", t_metered - wrappers_s - sum(nets.values()), frames, "frame"),
+        ("read + parse the log (logio)", t_read, frames, "frame", FRONTEND),
+        ("parser.update (decode, E2E, bucket)", nets["update"], frames, "frame", FRONTEND),
+        ("parser.snapshot (+ applied pressure)", nets["snapshot"], ticks, "tick", FRONTEND),
+        ("replay's own loop (timeline, dispatch)", t_metered - wrappers_s - sum(nets.values()), frames, "frame",
+         FRONTEND),
+        ("controller.step (core)", nets["step"], ticks, "tick", CONTROL),
+        ("gate.apply", nets["gate"], ticks, "tick", CONTROL),
+        ("CSV formatting", nets["csv"], ticks, "tick", WRITER),
     ]
     seconds_of_log = ticks * cfg.loop.period_s
-    print(f"\nbreakdown over {seconds_of_log:.0f} s of log ({frames} frames, {ticks} ticks), "
+    print(f"\nbreakdown over {seconds_of_log:.0f} s of log ({frames} frames, {ticks} ticks), in one process, "
           f"extrapolated to one hour:")
-    total_h = 0.0
-    for label, seconds, n, unit in rows:
+    per_stage: dict[str, float] = {}
+    for label, seconds, n, unit, stage in rows:
         per_hour = seconds * 3600.0 / seconds_of_log
-        total_h += per_hour
-        print(f"  {label:40s} {seconds / n * 1e6:6.2f} us/{unit:5s} {per_hour:6.2f} s/h")
-    print(f"  {'total':40s} {'':15s} {total_h:6.2f} s/h   (goal <= {3600 / GOAL_X_REAL_TIME:.0f} s/h)")
-    pipeline_s = nets["update"] + nets["snapshot"] + nets["step"] + nets["gate"]
-    print(f"  of which the parser and the core (the Pipeline, not replay's): "
-          f"{pipeline_s * 3600 / seconds_of_log:.2f} s/h")
+        per_stage[stage] = per_stage.get(stage, 0.0) + per_hour
+        print(f"  {label:40s} {seconds / n * 1e6:6.2f} us/{unit:5s} {per_hour:6.2f} s/h   [{stage}]")
+    print(f"  {'total, one process (helpers never)':40s} {'':15s} {sum(per_stage.values()):6.2f} s/h")
+    print(f"  with helpers, per process (beside each other on free cores: the largest bounds the wall "
+          f"time, goal <= {3600 / GOAL_X_REAL_TIME:.0f} s/h; sending the ticks over not included):")
+    for stage, per_hour in per_stage.items():
+        print(f"    {stage:38s} {'':15s} {per_hour:6.2f} s/h")
 
 
 def replay_run(log: Path, out_dir: Path, cfg, plan, helpers: str) -> tuple[float, float, float, bool]:
