@@ -48,6 +48,13 @@ d(beta)/d(ln alpha) = f_n/f_n', ~0.5 bar in the band, ~1.6 bar at 60 Nm), which
 turns a ~10 % torque-ratio change between the two into ~+15 % alpha_hat and
 ~+0.08 bar beta_hat against the instantaneous truth. The torque the feedforward
 gets at the hold stays right (alpha_hat follows it), the split does not.
+The other limit is the estimate itself: T_ec_hat is the engine ECU's torque
+minus inertia (W8), so it carries that torque's map error. On the virtual
+vehicle's 60-engagement idle run (issue 5, measured with the plant's thermal
+coefficients at 0): with an exact engine torque both methods stay within 1.7 %
+and 0.038 bar after engagement 10; with the EMS's +-2 % / +-1 Nm map error
+(periods 173 s / 61 s) RLS's beta swings by up to 0.067 bar (1 Nm is 0.03-0.04
+bar where the band's f_n' is 25-35 Nm/bar).
 
 Two adapters run side by side on the same data; ``TptmParams.method`` selects
 which one the feedforward uses (the other is telemetry / a comparison).
