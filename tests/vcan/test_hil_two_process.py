@@ -102,10 +102,13 @@ FLOOD_MIN_FRAMES_PER_S = 4000.0
 # Skipped ticks under the flood, beyond those of the same session without it (share of ticks).
 # With kernel filters clutchd never wakes for a flood frame; the flood still costs the VM's one
 # CPU its frame writes (each a trapped syscall), and the busier VM is stalled more by the host:
-# 0-9 points more measured over 4 pairs of sessions on a busy 2-CPU host (the sessions alone
-# skip 4-14 %). Were the flood to reach clutchd's socket, receiving it would cost ~180 us a frame
-# in the VM (benchmarks/bench_vcan.py): at the flood's >= 4000 frames/s, most of the CPU.
-FLOOD_EXTRA_SKIPPED_MAX = 0.10
+# 0-9 points more measured over 4 pairs of sessions on a busy 2-CPU host when the sessions alone
+# skipped 4-14 %; on a busier host, with 14-27 % skipped alone, 0.9, 11.7 and 15.2 points (one
+# fresh-clone CI each, the second and third in a row). Were the flood to reach clutchd's socket,
+# receiving it would cost ~180 us a frame in the VM (benchmarks/bench_vcan.py): at the flood's
+# >= 4000 frames/s, ~70 % of the CPU, far beyond this bound; that no flood frame reaches it at
+# all is asserted exactly by test_kernel_filters_keep_the_flood_out_of_clutchd.
+FLOOD_EXTRA_SKIPPED_MAX = 0.25
 
 
 def test_kernel_filters_keep_the_flood_out_of_clutchd(hil_flood):
