@@ -92,7 +92,7 @@ class TxFrame:
         for n, (lo, hi) in enumerate(self.ranges):
             namespace[f"lo{n}"], namespace[f"hi{n}"] = lo, hi
             clamped.append(f"(lo{n} if v{n} < lo{n} else (hi{n} if v{n} > hi{n} else v{n}))")
-        names = "".join(f"v{n}, " for n in range(len(self.ranges)))
+        names = "".join(f"v{n}, " for n in range(len(self.ranges))) or "() "
         source = [f"def build(values):\n    {names}= values\n    data = encode([{', '.join(clamped)}])\n"]
         if protection is not None:
             source.append("    data = protect(data, frame.counter)\n")
