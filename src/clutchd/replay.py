@@ -864,10 +864,10 @@ def _replay_in_stages(path: str | Path, cfg: Config, plan: Plan, tap: AppliedPre
 
     Returns (the frontend summary as of the last batch run here, interrupted). Ctrl-C
     stops at a batch boundary, so that summary and the CSV end at the same tick."""
-    receiver, sender = multiprocessing.get_context(FORK).Pipe(duplex=False)
+    context = multiprocessing.get_context(FORK)
+    receiver, sender = context.Pipe(duplex=False)
     _widen_pipe(sender.fileno())
-    child = multiprocessing.get_context(FORK).Process(
-        target=_frontend_child, args=(sender, path, cfg, plan, tap, options), daemon=True)
+    child = context.Process(target=_frontend_child, args=(sender, path, cfg, plan, tap, options), daemon=True)
     child.start()
     sender.close()
     interrupts: list[int] = []
@@ -933,7 +933,10 @@ def _frontend_child(sender: Any, path: str | Path, cfg: Config, plan: Plan, tap:
     except BrokenPipeError:
         pass                                        # the parent stopped reading (Ctrl-C)
     except Exception as exc:  # noqa: BLE001 - a bug here must end the parent's loop with its message
-        sender.send(("failed", f"{type(exc).__name__}: {exc}", None, report))
+        try:
+            sender.send(("failed", f"{type(exc).__name__}: {exc}", None, report))
+        except OSError:
+            pass                                    # the parent is gone too
     finally:
         sender.close()
 
