@@ -285,14 +285,14 @@ control:
     command_holdoff_s: 0.5
     independent:
       band_lo_nm: 8.0
-      band_hi_nm: 40.0
+      band_hi_nm: 60.0
       min_band_samples: 3
       lambda_avg_max_n: 2
-      gamma: 0.002
+      gamma: 0.0005
       mu_nm2: 2500.0
       phi_min_nm: 15.0
       eps_max_nm: 20.0
-      coupling_max: 0.6
+      fit_spread_min: 0.01
     rls:
       r_nm2: 4.0
       q_alpha_per_s: 2.0e-05

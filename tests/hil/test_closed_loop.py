@@ -55,11 +55,10 @@ def test_idle_slip_tracking_converged(idle_long):
     assert converged <= TRACK_CONVERGED_MAX_NM
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: engagements 1-3 already track within 1.75 Nm "
-                   "(alpha adapts inside the first hold), so 30-32 (1.28-1.30 Nm) is only 22-27 % "
-                   "better. The independent law's gamma / 10 (alpha's time constant ~ one engagement) "
-                   "gives 4.34 -> 1.16 Nm (73 %) but then a 20 % slope error no longer converges in 10 "
-                   "short engagements (tests/core/test_adaptation.py); see issue 5")
+@pytest.mark.xfail(strict=True, reason="not met yet: independent 2.97 -> 1.26 Nm (58 %), RLS "
+                   "1.67 -> 1.30 Nm (22 %: it learns inside the first hold). The converged figure is held "
+                   "up by the pack heating within each hold (0.39 Nm on a clutch of constant friction "
+                   "and an exact engine torque) and by the EMS map error; see issue 5")
 def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
     _, _, a = idle_long
     start = metrics.tracking_rms_nm(a, range(1, 4))
@@ -67,13 +66,12 @@ def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: worst after engagement 10 independent 14.4 % "
-                   "alpha / 0.087 bar beta, RLS 4.3 % / 0.068. Two causes, measured apart on this "
-                   "scenario: with a constant clutch and an exact engine torque both meet it (RLS "
-                   "0.7 % / 0.038, independent 1.7 % / 0.017); the EMS map error (2 % and 1 Nm, "
-                   "periods 173 s / 61 s) goes straight into the forward estimate (RLS 2.4 % / 0.067 "
-                   "on a constant clutch); the pack's friction swings 3-7 % within an engagement as it "
-                   "heats (independent 11.8 % / 0.083 with an exact engine torque); see issue 5")
+@pytest.mark.xfail(strict=True, reason="not met yet: worst after engagement 10 independent 6.6 % "
+                   "alpha / 0.061 bar beta, RLS 4.3 % / 0.068. Independent, measured apart: with an exact "
+                   "engine torque 3.8 % / 0.054 (the pack's friction rises 3-6 % within each hold), and "
+                   "0.5 % / 0.017 on a clutch of constant friction; the EMS map error (+-2 % and +-1 Nm, "
+                   "+-5 % of a 30 Nm hold) goes straight into T_ec_hat and is unobservable at idle; see "
+                   "issue 5 and the tptm module docstring")
 def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long):
     method, _, a = idle_long
     worst_a = worst_b = 0.0

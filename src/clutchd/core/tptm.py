@@ -36,25 +36,20 @@ play modelled every slip sample is aligned (``ActuatorModel``): the same run end
 within 1 % and 0.035 bar (both methods). The width is nominal, so falling-branch samples keep an
 error of (h_true - h) f_n'.
 
-Known limit (both methods, worst for the independent one): the model is one
-(alpha, beta) per clutch state. A slipping pack heats within one engagement (the
-virtual vehicle: friction +3-7 % over one 3 s idle hold, recovering in the rest),
-so the band samples of the ramp up and the alpha samples of the hold see
-different clutches. A hold is one pressure, where only
-the torque is observable; W29-W32 put all of its drift into alpha_hat. And
-where the band (beta) and hold (alpha) samples disagree, the independent fixed
-point moves along the poorly conditioned alpha-beta valley (at constant torque
-d(beta)/d(ln alpha) = f_n/f_n', ~0.5 bar in the band, ~1.6 bar at 60 Nm), which
-turns a ~10 % torque-ratio change between the two into ~+15 % alpha_hat and
-~+0.08 bar beta_hat against the instantaneous truth. The torque the feedforward
-gets at the hold stays right (alpha_hat follows it), the split does not.
-The other limit is the estimate itself: T_ec_hat is the engine ECU's torque
-minus inertia (W8), so it carries that torque's map error. On the virtual
-vehicle's 60-engagement idle run (issue 5, measured with the plant's thermal
-coefficients at 0): with an exact engine torque both methods stay within 1.7 %
-and 0.038 bar after engagement 10; with the EMS's +-2 % / +-1 Nm map error
-(periods 173 s / 61 s) RLS's beta swings by up to 0.067 bar (1 Nm is 0.03-0.04
-bar where the band's f_n' is 25-35 Nm/bar).
+Known limits, measured on the virtual vehicle's 60-engagement idle run (issue 5;
+independent method, worst |error| against the instantaneous truth at the end of
+engagements 10-60):
+  * The model is one (alpha, beta) per clutch state, but a slipping pack heats
+    within one engagement (friction +3-6 % over one 3 s idle hold, recovering in
+    the rest): alpha_hat lags the rise in the hold and carries the hot value into
+    the next, cooler ramp. With an exact engine torque: 3.8 % and 0.054 bar
+    (0.5 % and 0.017 bar with the plant's thermal coefficients at 0).
+  * T_ec_hat is the engine ECU's torque minus inertia (W8), so it carries that
+    torque's map error, unobservable at idle (no application period of the
+    net torque compensation at standstill): the EMS's +-2 % / +-1 Nm (periods
+    173 s / 61 s) is +-5 % of a 30 Nm hold, and alpha_hat follows it (6.6 % and
+    0.061 bar with both effects; the beta error peaks on the first engagement
+    after a rest, when the cooled oil has moved the touch point by ~0.06 bar).
 
 Two adapters run side by side on the same data; ``TptmParams.method`` selects
 which one the feedforward uses (the other is telemetry / a comparison).
@@ -66,32 +61,33 @@ Independent (3b, W25-W36), with departures and why:
   * W26 averages p_t over the band and W28 subtracts lambda_n. That mean
     depends on where in the band the samples fell (the ramp profile) and on
     alpha; method.md demands lambda_n at the same torque band. clutchd takes
-    it per sample along the linearized, aligned model
-        T_ec_hat = alpha (phi - phi' d_beta),   phi' = F[f_n'(A[p_t] - beta_hat)]
-    i.e. W26 keeps the running means u = <phi/phi'> and v = <T_ec_hat/(alpha_hat phi')>
-    (model and measured torque in pressure units, "pressure at the same
-    torque", each sample with the alpha_hat of its own instant: the friction
-    of the ramp up is not the friction at the end of the hold), and the
-    engagement's intercept is
-        delta = lambda_n + beta_hat + d_beta,   d_beta = (u - v) / (1 - c)
-    At the true (alpha, beta), d_beta = 0 for every sample, whatever pressures
-    the engagement used. Linear in T_ec_hat, so noise does not bias it.
-  * The 1/(1 - c): alpha_hat was fitted under the old beta_hat, so it moves
-    with beta: d(ln alpha_hat)/d(beta) = rho, the alpha law's weighted mean of
-    phi'/phi. Solving both to first order removes the loop gain
-    c = kappa rho u between the two laws (kappa = 1 - exp(-gamma dt sum w),
-    the share of its error the alpha law removed during the engagement;
-    u stands for v, equal at the solution and noise-free). Without it W28 iterates that
-    loop once per engagement and, under W27's averaging, converges slowly.
-    c -> 1 means no torque above the band (alpha and beta not separable):
-    c is capped at ``coupling_max``. alpha_hat then takes the consistent step
-    for the beta change that W27 applies.
+    the band's x-intercept from the band alone, as a line through its samples
+    along the linearized, aligned model
+        T_ec_hat = a phi - b phi',   phi' = F[f_n'(A[p_t] - beta_hat)],   d_beta = b / a
+    (least squares over the engagement's band samples, W26 as running sums),
+    and the engagement's intercept is delta = lambda_n + beta_hat + d_beta. The
+    slope a is the band's own: an intercept is a property of the map's shape,
+    not of its scale, so beta does not inherit alpha_hat's error. Taking alpha_hat
+    for a instead (a one-parameter fit) made the band the place where alpha's
+    errors turned into beta's: on the virtual vehicle's idle run the ramp up
+    meets a pack cooled since the last hold, ~3-5 % less friction than the
+    alpha_hat that hold left, and beta_hat settled 0.05-0.08 bar above the truth,
+    alpha_hat 5-12 % above it along the alpha-beta valley (both now centred on
+    the truth). At the true (alpha, beta), b = 0 whatever pressures the engagement
+    used; linear in T_ec_hat, so noise does not bias it. An engagement whose band
+    samples do not span pressures (1 - r^2 of phi and phi' below
+    ``fit_spread_min``) or fit no rising line does not update lambda.
+  * alpha_hat was fitted under the old beta_hat, so at the end of an engagement it
+    takes the step consistent with the beta change that W27 applies:
+    d(ln alpha_hat) = kappa rho d(beta_hat), rho the alpha law's weighted mean of
+    phi'/phi, kappa = 1 - exp(-gamma dt sum w) the share of its error the alpha
+    law removed during the engagement.
   * W27 with m capped at ``lambda_avg_max_n``: a cumulative mean stops
     tracking a drifting clutch; capped, it becomes an exponential average.
   * W32 prints d(alpha)/dt = -gamma eps without the regressor; clutchd uses the
     normalized gradient gamma eps phi / (1 + phi^2/mu) (method.md) on samples
     with phi > ``phi_min_nm`` (W29), alpha projected onto its bounds.
-  * eps is clipped at ``eps_max_nm`` in both laws (the band means use
+  * eps is clipped at ``eps_max_nm`` in both laws (the band fit uses
     alpha_hat phi - eps for T_ec_hat): one torque spike must not move beta.
 
 RLS (3a, W17-W24), departures: the innovation (T_ec_hat - g) that W24 as
@@ -193,17 +189,21 @@ class IndependentParams:
     """Independent estimation (W25-W36)."""
 
     band_lo_nm: float = param(8.0, 0.0, 1000.0, "Nm", "c5 of W25: band samples need c5 < alpha_hat phi")
-    band_hi_nm: float = param(40.0, 0.0, 1000.0, "Nm", "c6 of W25: band samples need alpha_hat phi < c6")
+    band_hi_nm: float = param(60.0, 0.0, 1000.0, "Nm", "c6 of W25: band samples need alpha_hat phi < c6")
     min_band_samples: int = param(3, 1, 100000, "ticks",
                                   "an engagement with fewer band samples does not update lambda (W27)")
     lambda_avg_max_n: int = param(2, 0, 100000, "engagements",
                                   "cap of m in W27: 1/(m+1) is the weight of the newest engagement")
-    gamma: float = param(0.002, 0.0, 100.0, "1/(Nm^2 s)", "W32 gradient gain (with regressor, normalized)")
+    gamma: float = param(0.0005, 0.0, 100.0, "1/(Nm^2 s)",
+                         "W32 gradient gain (with regressor, normalized); alpha's time constant "
+                         "(1 + phi^2/mu)/(gamma phi^2) is 1.4 s at phi = 60 Nm: a hold's estimate "
+                         "averages T_ec_hat's error over the hold")
     mu_nm2: float = param(2500.0, 1e-6, 1e9, "Nm^2", "normalization of W32: gamma eps phi / (1 + phi^2/mu)")
     phi_min_nm: float = param(15.0, 0.0, 1000.0, "Nm", "W29: alpha adapts only where the regressor phi exceeds this")
     eps_max_nm: float = param(20.0, 0.1, 1000.0, "Nm", "W31's eps is clipped to +-this in both laws (outliers)")
-    coupling_max: float = param(0.6, 0.0, 0.95, "-",
-                                "cap of the alpha-beta loop gain c removed at the end of an engagement")
+    fit_spread_min: float = param(0.01, 1e-9, 1.0, "-",
+                                  "W26 band fit: 1 - r^2 of phi and phi' below this (the band samples do not "
+                                  "span pressures) does not update lambda")
 
     def __post_init__(self) -> None:
         require(self.band_lo_nm < self.band_hi_nm,
@@ -364,7 +364,7 @@ class IndependentAdapter:
 
     __slots__ = ("fn", "lambda_n", "dt_s", "_p", "alpha_min", "alpha_max", "beta_min", "beta_max",
                  "_f_value", "_f_slope", "phi_nm", "phi_slope_nm_per_bar", "eps_nm", "alpha", "beta", "lambda_bar",
-                 "delta_bar", "n_delta", "m_lambda", "_n", "_u_bar", "_v_bar", "_w_sum", "_rho_bar")
+                 "delta_bar", "n_delta", "m_lambda", "_n", "_s_pp", "_s_pq", "_s_qq", "_s_tp", "_s_tq", "_w_sum", "_rho_bar")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
                  alpha: float, beta: float, lambda_bar: float, delta_bar: float, n_delta: int,
@@ -386,10 +386,9 @@ class IndependentAdapter:
         self.delta_bar = delta_bar      # delta of the latest closed engagement (W26)
         self.n_delta = n_delta          # its number of band samples
         self.m_lambda = m_lambda        # W27 m (capped)
-        # W26 running means of the open engagement: model and measured torque in pressure units
+        # W26 sums of the open engagement's band samples (least squares of the band's line)
         self._n = 0
-        self._u_bar = 0.0
-        self._v_bar = 0.0
+        self._s_pp = self._s_pq = self._s_qq = self._s_tp = self._s_tq = 0.0
         # weighted mean of F[f_n']/phi over the alpha samples: d(ln alpha_hat)/d(beta) of the alpha fit
         self._w_sum = 0.0
         self._rho_bar = 0.0
@@ -412,12 +411,15 @@ class IndependentAdapter:
         eps = clip(model_nm - torque_nm, -p.eps_max_nm, p.eps_max_nm)
         self.eps_nm = eps
         if p.band_lo_nm < model_nm < p.band_hi_nm and slope > 0.0:
-            # W25 on the model torque (noise-free), W26 running means in pressure units
-            n = self._n
-            self._u_bar = n / (n + 1) * self._u_bar + phi / slope / (n + 1)
-            # (model_nm - eps is T_ec_hat with its outliers clipped)
-            self._v_bar = n / (n + 1) * self._v_bar + (model_nm - eps) / alpha / slope / (n + 1)
-            self._n = n + 1
+            # W25 on the model torque (noise-free); W26 as the sums of the band's line
+            # T_ec_hat = a phi - b phi' (model_nm - eps is T_ec_hat with its outliers clipped)
+            t = model_nm - eps
+            self._n += 1
+            self._s_pp += phi * phi
+            self._s_pq += phi * slope
+            self._s_qq += slope * slope
+            self._s_tp += t * phi
+            self._s_tq += t * slope
             updated = True
         if phi > p.phi_min_nm:
             # W32 corrected: d(alpha_hat) = -gamma dt eps phi / (1 + phi^2/mu), projected on the bounds
@@ -431,34 +433,33 @@ class IndependentAdapter:
         return updated
 
     def end_engagement(self) -> None:
-        """W26-W28 at the end of an engagement, the alpha-beta coupling removed (module docstring)."""
+        """W26-W28 at the end of an engagement: the band's line, its intercept averaged (module docstring)."""
         p = self._p
-        if self._n >= p.min_band_samples:
-            alpha = self.alpha
-            g = self._u_bar - self._v_bar
-            # share of its initial error the alpha law removed in this engagement: 1 - exp(-sum gamma dt w)
-            kappa = 1.0 - math.exp(-p.gamma * self.dt_s * self._w_sum)
-            # loop gain between the alpha law and W28, capped (c -> 1: alpha and beta not separable)
-            # (u for v: equal at the solution, and noise-free, so 1/(1 - c) adds no noise bias)
-            c = clip(kappa * self._rho_bar * self._u_bar, 0.0, p.coupling_max)
-            # W26 result: the x-intercept this engagement sees, d_beta = g / (1 - c)
-            delta = self.lambda_n + self.beta + g / (1.0 - c)
-            m = min(self.m_lambda, p.lambda_avg_max_n)
-            # W27: lambda <- m/(m+1) lambda + 1/(m+1) delta
-            lam = m / (m + 1) * self.lambda_bar + delta / (m + 1)
-            self.m_lambda = min(m + 1, p.lambda_avg_max_n)
-            # W28: beta_hat = lambda_hat - lambda_n, projected on its bounds
-            beta = clip(lam - self.lambda_n, self.beta_min, self.beta_max)
-            # alpha_hat consistent with the new beta_hat, projected on its bounds
-            alpha *= 1.0 + kappa * self._rho_bar * (beta - self.beta)
-            self.alpha = clip(alpha, self.alpha_min, self.alpha_max)
-            self.beta = beta
-            self.lambda_bar = self.lambda_n + beta
-            self.delta_bar = delta
-            self.n_delta = self._n
+        s_pp, s_pq, s_qq = self._s_pp, self._s_pq, self._s_qq
+        # normal equations of T_ec_hat = a phi - b phi' over the band samples
+        det = s_pp * s_qq - s_pq * s_pq
+        if self._n >= p.min_band_samples and det > p.fit_spread_min * s_pp * s_qq:
+            a = (s_qq * self._s_tp - s_pq * self._s_tq) / det
+            b = (s_pq * self._s_tp - s_pp * self._s_tq) / det
+            if a > 0.0:
+                # W26 result: the x-intercept this engagement sees
+                delta = self.lambda_n + self.beta + b / a
+                m = min(self.m_lambda, p.lambda_avg_max_n)
+                # W27: lambda <- m/(m+1) lambda + 1/(m+1) delta
+                lam = m / (m + 1) * self.lambda_bar + delta / (m + 1)
+                self.m_lambda = min(m + 1, p.lambda_avg_max_n)
+                # W28: beta_hat = lambda_hat - lambda_n, projected on its bounds
+                beta = clip(lam - self.lambda_n, self.beta_min, self.beta_max)
+                # alpha_hat consistent with the new beta_hat: d(ln alpha) = kappa rho d(beta)
+                kappa = 1.0 - math.exp(-p.gamma * self.dt_s * self._w_sum)
+                self.alpha = clip(self.alpha * (1.0 + kappa * self._rho_bar * (beta - self.beta)),
+                                  self.alpha_min, self.alpha_max)
+                self.beta = beta
+                self.lambda_bar = self.lambda_n + beta
+                self.delta_bar = delta
+                self.n_delta = self._n
         self._n = 0
-        self._u_bar = 0.0
-        self._v_bar = 0.0
+        self._s_pp = self._s_pq = self._s_qq = self._s_tp = self._s_tq = 0.0
         self._w_sum = 0.0
         self._rho_bar = 0.0
 
