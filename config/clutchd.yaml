@@ -283,6 +283,9 @@ control:
     reverse_torque_max_nm: 10.0
     capacity_margin_nm: 20.0
     command_holdoff_s: 0.5
+    zero_time_constant_s: 1.0
+    zero_max_nm: 5.0
+    zero_settle_s: 1.0
     independent:
       band_lo_nm: 8.0
       band_hi_nm: 60.0

@@ -8,7 +8,8 @@ The papers' figures, computed the same way for the demo's table and the HIL test
     tracking_rms_nm     true clutch torque vs the request, over the holds of the given
                         engagements (W paper Table I: 10.2108 Nm over 3 engagements at
                         the start, 3.745 Nm over 3 once alpha and beta converged)
-    learned_error       alpha_hat/alpha - 1 and beta_hat - beta at the end of an engagement
+    learned_error       alpha_hat/alpha - 1 and beta_hat - beta once clutchd has closed an
+                        engagement (``closed_tick``)
     torque constant     l_hat vs 1/c (N paper: within 0.1 of 1/0.7 and 1/1.5)
 
 Ticks and truth rows are both on the 10 ms grid from t = 0, so row k of one is
@@ -36,6 +37,7 @@ class Aligned:
     mode_req: np.ndarray
     locked: np.ndarray
     engagement: np.ndarray        # truth: engagements started so far (1-based while in one)
+    slip_engaged: np.ndarray      # clutchd: its own slip-engagement detector (W14-W16) engaged (1/0)
     alpha_hat: np.ndarray
     beta_hat: np.ndarray
     l_hat: np.ndarray
@@ -52,7 +54,7 @@ def align(result) -> Aligned:
     return Aligned(
         t_s=tick(ticks.t_s), est_nm=tick(ticks.est_clutch_torque_nm), true_nm=col("clutch_torque_nm"),
         req_nm=col("clutch_torque_req_nm"), mode_req=col("clutch_mode_req"), locked=col("locked"),
-        engagement=col("engagement_index"), alpha_hat=tick(ticks.slope_gain),
+        engagement=col("engagement_index"), slip_engaged=tick(ticks.slip_engaged), alpha_hat=tick(ticks.slope_gain),
         beta_hat=tick(ticks.parallel_shift_bar), l_hat=tick(ticks.torque_constant),
         alpha_true=col("alpha"), beta_true=col("beta_bar"), l_true=col("torque_constant"))
 
@@ -97,6 +99,23 @@ def end_of_engagement(a: Aligned, n: int) -> int:
         if a.engagement[stop - 1] == n and a.engagement[start] < n:
             return int(stop - 1)
     raise ValueError(f"the run has no engagement {n} (it has {engagements(a)})")
+
+
+def closed_tick(a: Aligned, n: int) -> int:
+    """Index of the tick on which clutchd closed engagement ``n``: the first tick from the end
+    of its slip request on which clutchd's detector no longer reports an engagement (the
+    independent method's W27-W28 update lands on that tick), at the latest the last tick
+    before the next request.
+
+    The detector ends an engagement ``SlipParams.hold_off_s`` after its data stop, so at
+    the end of the request (``end_of_engagement``) the independent method's beta_hat is
+    still the one of engagement n - 1.
+    """
+    k_end = end_of_engagement(a, n)
+    after = a.mode_req[k_end + 1:] == MODE_SLIP
+    stop = k_end + 1 + (int(np.argmax(after)) if after.any() else after.size)
+    closed = np.flatnonzero(a.slip_engaged[k_end:stop] < 0.5)
+    return k_end + int(closed[0]) if closed.size else stop - 1
 
 
 def learned_error(a: Aligned, k: int) -> tuple[float, float]:

@@ -200,9 +200,11 @@ class ClosedLoopRecord:
 def run_controller(controller: Controller, truth: tuple[float, float], requests: list[tuple[int, float]],
                    n_engagements: int, seed: int, torque_noise_nm: float = 0.0,
                    rig: EngineClutchRig | None = None, command_delivered: bool = True,
-                   applied_factor: float = 1.0, dead_ticks: range = range(0)) -> list[ClosedLoopRecord]:
+                   applied_factor: float = 1.0, dead_ticks: range = range(0),
+                   torque_offset_nm: float = 0.0) -> list[ClosedLoopRecord]:
     """The whole controller in closed loop with the rig: ``applied_factor`` x its p_t drives
-    the clutch; ``command_delivered`` is what the shell tells it about its commands. In the
+    the clutch; ``command_delivered`` is what the shell tells it about its commands; the
+    engine ECU reports its torque ``torque_offset_nm`` off the true one. In the
     ticks ``dead_ticks`` of each request profile the bus is dead: no valid measurements, the
     commands not delivered, the actuator de-energised on its timeout (p 0)."""
     rng = random.Random(seed)
@@ -219,7 +221,7 @@ def run_controller(controller: Controller, truth: tuple[float, float], requests:
             inp.measurements_valid = not dead
             inp.command_delivered = command_delivered and not dead
             t_e, w_e = rig.sample()
-            inp.eng_torque_nom_nm = t_e + rng.gauss(0.0, torque_noise_nm)
+            inp.eng_torque_nom_nm = t_e + torque_offset_nm + rng.gauss(0.0, torque_noise_nm)
             inp.eng_speed_rad_s = round(w_e / SPEED_LSB_RAD_S) * SPEED_LSB_RAD_S
             inp.clutch_mode_req = mode
             inp.clutch_torque_req_nm = torque

@@ -38,6 +38,29 @@ def test_closed_loop_torque_tracking_improves_to_within_2_percent(method):
 
 
 @pytest.mark.parametrize("method", ["independent", "rls"])
+@pytest.mark.parametrize("offset_nm", [2.0, -2.0])
+def test_the_engine_torque_offset_is_the_maps_zero_not_its_shift(method, offset_nm):
+    """An engine ECU reporting 2 Nm too much (or too little) puts that offset into T_ec_hat. Measured
+    as the zero while the clutch is released between engagements and subtracted, it leaves the
+    learned map and the tracking as with an exact torque; without the zero (time constant 0) the
+    offset is learned as a shift and the hold misses its request by over 5 %."""
+    truth = (1.1, 0.1)
+    requests = request_profile(30.0, 0.8, 1.0) + [(MODE_REQ_OPEN, 0.0)] * 250
+    achieved = {}
+    for tau_s in (1.0, 0.0):
+        controller = Controller(ControllerParams(tptm=TptmParams(method=method, zero_time_constant_s=tau_s)), DT_S)
+        records = run_controller(controller, truth, requests, 12, seed=4, torque_noise_nm=2.0,
+                                 torque_offset_nm=offset_nm)
+        achieved[tau_s] = records[-1].achieved_nm / records[-1].requested_nm - 1.0
+        if tau_s:
+            assert controller.zero.zero_nm == pytest.approx(offset_nm, abs=0.1)
+            alpha, beta = controller.adaptation.alpha, controller.adaptation.beta
+            assert abs(alpha / truth[0] - 1.0) <= 0.02 and abs(beta - truth[1]) <= 0.03, (alpha, beta)
+    assert abs(achieved[1.0]) <= 0.02
+    assert abs(achieved[0.0]) > 0.05
+
+
+@pytest.mark.parametrize("method", ["independent", "rls"])
 def test_nothing_is_learned_while_the_commands_do_not_reach_the_bus(method):
     """Commands lost on the way (sends failing, another node on clutchd's IDs): the clutch acts
     on something else than clutchd's p_t (here 70 % of it), so its torque contradicts the map

@@ -55,29 +55,29 @@ def test_idle_slip_tracking_converged(idle_long):
     assert converged <= TRACK_CONVERGED_MAX_NM
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: independent 2.97 -> 1.26 Nm (58 %), RLS "
-                   "1.67 -> 1.30 Nm (22 %: it learns inside the first hold). The converged figure is held "
-                   "up by the pack heating within each hold (0.39 Nm on a clutch of constant friction "
-                   "and an exact engine torque) and by the EMS map error; see issue 5")
-def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long):
-    _, _, a = idle_long
+def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long, request):
+    method, _, a = idle_long
+    if method == "rls":
+        request.applymarker(pytest.mark.xfail(strict=True, reason=(
+            "not met yet: RLS 1.85 -> 1.40 Nm (24 %): it learns inside the first hold, so 1-3 already "
+            "track; the converged figure is held up by the pack heating within each hold and the EMS's "
+            "+-2 % map error; see issue 5")))
     start = metrics.tracking_rms_nm(a, range(1, 4))
     converged = metrics.tracking_rms_nm(a, range(30, 33))
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: worst after engagement 10 independent 6.6 % "
-                   "alpha / 0.061 bar beta, RLS 4.3 % / 0.068. Independent, measured apart: with an exact "
-                   "engine torque 3.8 % / 0.054 (the pack's friction rises 3-6 % within each hold), and "
-                   "0.5 % / 0.017 on a clutch of constant friction; the EMS map error (+-2 % and +-1 Nm, "
-                   "+-5 % of a 30 Nm hold) goes straight into T_ec_hat and is unobservable at idle; see "
-                   "issue 5 and the tptm module docstring")
+@pytest.mark.xfail(strict=True, reason="not met yet: worst after engagement 10 independent 4.7 % alpha "
+                   "(beta 0.032 bar: met), RLS 3.9 % / 0.061 bar. Independent, measured apart: with a "
+                   "clutch of constant friction still 4.6 %: the EMS's +-2 % map error goes straight into "
+                   "T_ec_hat (unobservable at idle: no net torque period at standstill), and the touch "
+                   "point's drift within a burst leaves beta_hat ~0.02 bar behind, alpha_hat following it "
+                   "along the alpha-beta valley; see issue 5 and the tptm module docstring")
 def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long):
     method, _, a = idle_long
     worst_a = worst_b = 0.0
     for n in range(10, metrics.engagements(a) + 1):
-        k = metrics.end_of_engagement(a, n)
-        da, db = metrics.learned_error(a, k)
+        da, db = metrics.learned_error(a, metrics.closed_tick(a, n))
         worst_a, worst_b = max(worst_a, abs(da)), max(worst_b, abs(db))
     print(f"\n[{method}] after engagement 10: worst |alpha error| {worst_a:.2%}, |beta error| {worst_b:.3f} bar")
     assert worst_a <= ALPHA_REL_TOL

@@ -305,6 +305,7 @@ def session(truth_path, record_path, clutchd_stderr):
         t_s=t - t[0], est_nm=first_after(t2, est, t), true_nm=truth["clutch_torque_nm"],
         req_nm=truth["clutch_torque_req_nm"], mode_req=truth["clutch_mode_req"], locked=truth["locked"],
         engagement=truth["engagement_index"],
+        slip_engaged=first_after(t2, decode(db, CCU_2_ID, d2, "SlipEngaged"), t),
         alpha_hat=first_after(t3, decode(db, CCU_3_ID, d3, "SlopeGain"), t),
         beta_hat=first_after(t3, decode(db, CCU_3_ID, d3, "ParallelShift"), t),
         l_hat=first_after(t3, decode(db, CCU_3_ID, d3, "TorqueConstant"), t),

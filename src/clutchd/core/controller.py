@@ -5,7 +5,8 @@
     3. net torque  torque constant l (N7-N22, netorque.py): T_e = l * T_e_nom
     4. observer    T_ec_hat from T_e and w_e (W8-W13, observer.py)
     5. detection   slip-engagement conditions and events (W14-W16, slip.py)
-    6. adaptation  actuator/observer-aligned TPTM adapters (W17-W36, tptm.py)
+    6. adaptation  actuator/observer-aligned TPTM adapters (W17-W36, tptm.py), on samples
+                   less the map's zero (tptm.OpenClutchZero, learned while released)
     7. feedforward p_t and c_t from the torque request (W37-W39 corrected, feedforward.py)
     8. outputs     fill the one ``TickOutputs``
 
@@ -42,7 +43,7 @@ from clutchd.core.netorque import DrivelineParams, NetTorqueEstimator, NetTorque
 from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
 from clutchd.core.schema import require
 from clutchd.core.slip import SlipDetector, SlipParams
-from clutchd.core.tptm import MonotoneMap, TptmAdaptation, TptmParams
+from clutchd.core.tptm import MonotoneMap, OpenClutchZero, TptmAdaptation, TptmParams
 from clutchd.core.types import MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs, TickOutputs
 
 ENGAGEMENT_COUNT_WRAP = 65536     # CCU_2.EngagementCount is 16 bits and wraps
@@ -72,7 +73,7 @@ class ControllerParams:
 class Controller:
     """The functional core: ``step(inp) -> out`` once per tick of ``dt_s``."""
 
-    __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "adaptation", "feedforward", "out",
+    __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "zero", "adaptation", "feedforward", "out",
                  "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
                  "_p_applied_max", "_holdoff_ticks", "_since_delivered", "_from_release", "_applied_seen")
 
@@ -89,6 +90,7 @@ class Controller:
                                            state.l_hat, state.l_avg, state.n_periods)
         self.observer = ClutchTorqueObserver(params.observer, params.driveline.J_e_kgm2, dt_s)
         self.detector = SlipDetector(params.slip, dt_s, state.engagements)
+        self.zero = OpenClutchZero(params.tptm, dt_s)
         fn = MonotoneMap(params.tptm.pressure_bar, params.tptm.torque_nm, "tptm")
         self.adaptation = TptmAdaptation(params.tptm, fn, self.observer.coeffs, dt_s, state.alpha, state.beta_bar,
                                          state.lambda_bar, state.delta_bar, state.n_delta, state.m_lambda,
@@ -161,7 +163,11 @@ class Controller:
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
                 adaptation.end_engagement()
-            adaptation.step(p_applied, detector.torque_nm, data_ok and self._from_release, inp.oil_temp_degc)
+            # the map's zero: T_ec_hat with the clutch released on an open request
+            self.zero.step(detector.released and mode_req == MODE_REQ_OPEN and request_ok, detector.torque_nm,
+                           1 if w_e >= w_m else -1)
+            adaptation.step(p_applied, self.zero.correct(detector.torque_nm, detector.direction),
+                            data_ok and self._from_release, inp.oil_temp_degc)
         else:
             self._from_release = False
             # frozen: no detection, no adaptation; the actuator model still follows p_t

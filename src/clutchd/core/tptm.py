@@ -37,19 +37,21 @@ within 1 % and 0.035 bar (both methods). The width is nominal, so falling-branch
 error of (h_true - h) f_n'.
 
 Known limits, measured on the virtual vehicle's 60-engagement idle run (issue 5;
-independent method, worst |error| against the instantaneous truth at the end of
-engagements 10-60):
+independent method, worst |error| against the truth once clutchd has closed each
+of engagements 10-60; the map's zero subtracted, ``OpenClutchZero``):
+  * T_ec_hat is the engine ECU's torque minus inertia (W8), so it carries that
+    torque's map error. Its offset is the map's zero and is removed; its relative
+    part (the EMS's +-2 %, period 173 s) is unobservable at idle (no net torque
+    period at standstill) and goes straight into alpha_hat.
+  * The touch point drifts within a burst (-0.01 bar per engagement as the oil
+    warms); W27's average leaves beta_hat ~0.02 bar behind, and alpha_hat follows
+    along the alpha-beta valley (at constant torque d(beta)/d(ln alpha) = f_n/f_n',
+    ~1.6 bar at 60 Nm).
   * The model is one (alpha, beta) per clutch state, but a slipping pack heats
     within one engagement (friction +3-6 % over one 3 s idle hold, recovering in
-    the rest): alpha_hat lags the rise in the hold and carries the hot value into
-    the next, cooler ramp. With an exact engine torque: 3.8 % and 0.054 bar
-    (0.5 % and 0.017 bar with the plant's thermal coefficients at 0).
-  * T_ec_hat is the engine ECU's torque minus inertia (W8), so it carries that
-    torque's map error, unobservable at idle (no application period of the
-    net torque compensation at standstill): the EMS's +-2 % / +-1 Nm (periods
-    173 s / 61 s) is +-5 % of a 30 Nm hold, and alpha_hat follows it (6.6 % and
-    0.061 bar with both effects; the beta error peaks on the first engagement
-    after a rest, when the cooled oil has moved the touch point by ~0.06 bar).
+    the rest): alpha_hat lags the rise in the hold.
+  With all three: 4.7 % and 0.032 bar; with a clutch of constant friction 4.6 % and
+  0.035 bar.
 
 Two adapters run side by side on the same data; ``TptmParams.method`` selects
 which one the feedforward uses (the other is telemetry / a comparison).
@@ -105,7 +107,7 @@ from typing import Literal
 
 import numpy as np
 
-from clutchd.core.discretize import zoh
+from clutchd.core.discretize import ticks_covering, zoh
 from clutchd.core.observer import ObserverCoefficients, ObserverFilter
 from clutchd.core.schema import param, require, require_increasing, table
 
@@ -265,6 +267,11 @@ class TptmParams:
                                      "no adaptation while clutchd's commands do not reach the bus, nor for "
                                      "this long after they do again: meanwhile the actuator ECU acts on its "
                                      "timeout (de-energised), and then needs its dead time and lag")
+    zero_time_constant_s: float = param(1.0, 0.0, 600.0, "s",
+                                        "time constant of the map's zero, T_ec_hat with the clutch released "
+                                        "on an open request (OpenClutchZero); 0: no zero is subtracted")
+    zero_max_nm: float = param(5.0, 0.0, 1000.0, "Nm", "bound of |zero|")
+    zero_settle_s: float = param(1.0, 0.0, 600.0, "s", "released this long before T_ec_hat counts for the zero")
     independent: IndependentParams = IndependentParams()
     rls: RlsParams = RlsParams()
 
@@ -536,6 +543,51 @@ class RlsAdapter:
         self.k_alpha = k1
         self.k_beta = k2
         return True
+
+
+class OpenClutchZero:
+    """The torque T_ec_hat reads with no pressure-made torque: the zero of the map T = alpha f_n(p - beta).
+
+    f_n is 0 at and below lambda_n, so the adapters' samples must be the torque the
+    pressure makes. With the clutch released on an open request (slipping, no
+    engagement) T_ec_hat is the pack's drag plus the engine ECU's torque offset
+    (W8: T_ec_hat is that torque minus inertia), and both change slowly: the zero is
+    their exponential average (time constant ``zero_time_constant_s``, bound
+    ``zero_max_nm``) over the released ticks from ``zero_settle_s`` after the release
+    on (the idle control's transient after a release is not the zero), subtracted
+    from every sample of the next engagement in the same slip direction (the drag
+    follows the slip, the offset does not: another direction gets no zero). On the
+    virtual vehicle the EMS's +-1 Nm offset alone is +-3 % of a 30 Nm hold.
+    """
+
+    __slots__ = ("zero_nm", "direction", "_gain", "_max_nm", "_settle_ticks", "_released_ticks")
+
+    def __init__(self, params: TptmParams, dt_s: float) -> None:
+        tau = params.zero_time_constant_s
+        self._gain = 1.0 - math.exp(-dt_s / tau) if tau > 0.0 else 0.0
+        self._max_nm = params.zero_max_nm
+        self._settle_ticks = ticks_covering(params.zero_settle_s, dt_s)
+        self._released_ticks = 0
+        self.zero_nm = 0.0
+        self.direction = 0              # slip direction the zero was measured in (0: none yet)
+
+    def step(self, released: bool, torque_nm: float, direction: int) -> None:
+        """One tick: ``released`` on an open request, ``torque_nm`` T_ec_hat signed by ``direction``
+        (the slip direction)."""
+        if not released:
+            self._released_ticks = 0
+            return
+        self._released_ticks += 1
+        if self._released_ticks <= self._settle_ticks:
+            return
+        if direction != self.direction:
+            self.direction = direction
+            self.zero_nm = 0.0
+        self.zero_nm = clip(self.zero_nm + self._gain * (torque_nm - self.zero_nm), -self._max_nm, self._max_nm)
+
+    def correct(self, torque_nm: float, direction: int) -> float:
+        """The pressure-made part of a sample signed by ``direction``."""
+        return torque_nm - self.zero_nm if direction == self.direction else torque_nm
 
 
 class TptmAdaptation:
