@@ -299,7 +299,7 @@ control:
     rls:
       r_nm2: 4.0
       q_alpha_per_s: 2.0e-05
-      q_beta_bar2_per_s: 8.0e-05
+      q_beta_bar2_per_s: 2.0e-05
       p0_alpha: 0.04
       p0_beta_bar2: 0.09
       p_alpha_min: 1.0e-06

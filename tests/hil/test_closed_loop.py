@@ -67,8 +67,8 @@ def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long, request):
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet: worst after engagement 10 independent 4.7 % alpha "
-                   "(beta 0.032 bar: met), RLS 3.9 % / 0.061 bar. Independent, measured apart: with a "
+@pytest.mark.xfail(strict=True, reason="not met yet (alpha; beta is met): worst after engagement 10 "
+                   "independent 4.7 % / 0.032 bar, RLS 3.9 % / 0.034 bar. Independent, measured apart: with a "
                    "clutch of constant friction still 4.6 %: the EMS's +-2 % map error goes straight into "
                    "T_ec_hat (unobservable at idle: no net torque period at standstill), and the touch "
                    "point's drift within a burst leaves beta_hat ~0.02 bar behind, alpha_hat following it "

@@ -218,7 +218,10 @@ class RlsParams:
 
     r_nm2: float = param(4.0, 1e-6, 1e6, "Nm^2", "R of W22-W23: variance of T_ec_hat about the model")
     q_alpha_per_s: float = param(2e-5, 0.0, 1.0, "1/s", "Q: random-walk variance of alpha per second of data")
-    q_beta_bar2_per_s: float = param(8e-5, 0.0, 1.0, "bar^2/s", "Q: random-walk variance of beta per second of data")
+    q_beta_bar2_per_s: float = param(2e-5, 0.0, 1.0, "bar^2/s",
+                                     "Q: random-walk variance of beta per second of data (0.009 bar over an "
+                                     "idle engagement's ~4 s of data, about the touch point's drift per "
+                                     "engagement; more lets beta take up the hold's heating along the valley)")
     p0_alpha: float = param(0.04, 1e-9, 10.0, "-", "initial variance of alpha")
     p0_beta_bar2: float = param(0.09, 1e-9, 10.0, "bar^2", "initial variance of beta")
     p_alpha_min: float = param(1e-6, 0.0, 10.0, "-", "lower bound of P[alpha, alpha]")
