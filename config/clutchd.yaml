@@ -283,6 +283,10 @@ control:
     reverse_torque_max_nm: 10.0
     capacity_margin_nm: 20.0
     command_holdoff_s: 0.5
+    temp_ref_degc: 40.0
+    touch_point_per_k_bar: -0.01
+    oil_temp_min_degc: -40.0
+    oil_temp_max_degc: 160.0
     zero_time_constant_s: 1.0
     zero_max_nm: 5.0
     zero_settle_s: 1.0
@@ -308,6 +312,11 @@ control:
       p_beta_max_bar2: 0.25
       rho_max: 0.98
       innovation_clip_sigma: 3.0
+  pack_thermal:
+    heat_capacity_j_k: 900.0
+    to_oil_w_k: 45.0
+    friction_per_k: 0.003
+    rise_max_k: 150.0
   feedforward:
     cpm_current_ma:
     - 0.0
@@ -335,6 +344,8 @@ control:
     prefill: false
     prefill_margin_bar: 0.2
     torque_abs_max_nm: 2000.0
+    play_compensation: true
+    play_deadband_bar: 0.01
   gate:
     p_min_bar: 0.0
     p_max_bar: 12.0

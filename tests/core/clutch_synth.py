@@ -23,11 +23,13 @@ from dataclasses import dataclass
 
 from clutchd.core.controller import Controller
 from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
+from clutchd.core.packtemp import PackThermalParams
 from clutchd.core.slip import SlipDetector, SlipParams
 from clutchd.core.tptm import MonotoneMap, TptmAdaptation, TptmParams
 from clutchd.core.types import MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs
 
 DT_S = 0.01
+RIG_THERMAL = PackThermalParams(friction_per_k=0.0)   # the rig's clutch does not heat: no friction prediction
 J_E_KGM2 = 0.18
 IDLE_RAD_S = 800.0 * 2.0 * math.pi / 60.0
 

@@ -5,7 +5,7 @@ import random
 import pytest
 
 from clutchd.core.feedforward import FallbackParams, Feedforward, FeedforwardParams, pressure_for_torque
-from clutchd.core.tptm import MonotoneMap, TptmParams
+from clutchd.core.tptm import ActuatorModel, MonotoneMap, TptmParams
 from clutchd.core.types import (CTRL_FALLBACK, CTRL_LOCKED, CTRL_OPEN, CTRL_TORQUE, MODE_REQ_LOCK, MODE_REQ_OPEN,
                                 MODE_REQ_SLIP)
 
@@ -109,3 +109,23 @@ def test_current_from_the_inverse_cpm():
 def test_inconsistent_limits_are_rejected(kwargs):
     with pytest.raises(ValueError):
         FeedforwardParams(**kwargs)
+
+
+@pytest.mark.parametrize("compensate", [True, False])
+def test_a_falling_torque_request_crosses_the_valve_play(compensate):
+    """Valve play 0.12 bar. A hold at 40 Nm, then 36 Nm: with the play inverted the command drops
+    by the play as well, so the valve (the adapters' model of it, no dead time or lag) comes down to
+    where 36 Nm needs it; uninverted the command stays inside the play and the valve, with it the
+    torque, stays at 40 Nm. Rising again to 40 Nm, both are back on the rising branch."""
+    half = 0.06
+    ff = Feedforward(FeedforwardParams(play_compensation=compensate), FallbackParams(), F_N, DT)
+    valve = ActuatorModel(0.0, 0.0, (0.0, 100.0), (2 * half, 2 * half), DT)
+
+    def hold(torque_nm: float) -> float:
+        for _ in range(50):
+            p_model = valve.step(ff.step(True, MODE_REQ_SLIP, torque_nm, 1.0, 0.0, 1.0, half), 50.0)
+        return F_N.value(p_model)
+
+    assert hold(40.0) == pytest.approx(40.0, abs=1e-6)
+    assert hold(36.0) == pytest.approx(36.0 if compensate else 40.0, abs=1e-6)
+    assert hold(40.0) == pytest.approx(40.0, abs=1e-6)

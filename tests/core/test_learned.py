@@ -8,6 +8,7 @@ import pytest
 from clutchd.core.controller import Controller, ControllerParams
 from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
 from clutchd.core.tptm import TptmParams
+from clutchd.core.types import MODE_REQ_OPEN, TickInputs
 
 PARAMS = ControllerParams()
 
@@ -90,3 +91,23 @@ def test_controller_refuses_a_state_that_does_not_fit():
     state, _ = LearnedState.from_dict(learned_dict(), PARAMS)
     with pytest.raises(ValueError):
         Controller(ControllerParams(tptm=TptmParams(alpha_max=1.05)), 0.01, state)
+
+
+def test_beta_follows_the_oil_temperature_and_is_persisted_at_the_reference():
+    """The touch point's nominal oil temperature sensitivity moves beta_hat (both adapters) with the
+    measured oil temperature; the learned state keeps the values at temp_ref_degc, so a restart at
+    another temperature starts from the same clutch."""
+    controller = Controller(PARAMS, 0.01)
+    inp = TickInputs(eng_speed_rad_s=84.0, mot_speed_rad_s=0.0, clutch_mode_req=MODE_REQ_OPEN,
+                     measurements_valid=True, request_valid=True, oil_temp_degc=60.0)
+    controller.step(inp)
+    shift = PARAMS.tptm.touch_point_per_k_bar * (60.0 - PARAMS.tptm.temp_ref_degc)
+    assert controller.adaptation.independent.beta == pytest.approx(shift, abs=1e-12)
+    assert controller.adaptation.rls.beta == pytest.approx(shift, abs=1e-12)
+    assert controller.out.parallel_shift_bar == pytest.approx(shift, abs=1e-12)
+    state = controller.learned_state()
+    assert state.beta_bar == pytest.approx(0.0, abs=1e-12) and state.rls_x[1] == pytest.approx(0.0, abs=1e-12)
+    # an unbelievable temperature moves nothing
+    inp.oil_temp_degc = 1e6
+    controller.step(inp)
+    assert controller.adaptation.independent.beta == pytest.approx(shift, abs=1e-12)

@@ -89,10 +89,11 @@ def run_service(cfg, plan, db, until_s: float, schedule=(), extra=None, script=N
     fn = MonotoneMap(cfg.control.tptm.pressure_bar, cfg.control.tptm.torque_nm, "tptm")
 
     def hook(t, inp, out):
-        # the feedforward's target for the request and the current learned values (W37/W38)
+        # the feedforward's target for the request and the current learned values (W37/W38), on
+        # the branch of the valve's play it is on
         req = inp.clutch_torque_req_nm
         target = (pressure_for_torque(fn, abs(req), out.slope_gain, out.parallel_shift_bar)
-                  if math.isfinite(req) else math.nan)
+                  + service.controller.feedforward.play_offset_bar if math.isfinite(req) else math.nan)
         run.ticks.append((t, out.ctrl_mode, out.target_pressure_bar, service.link.state,
                           out.fault_flags, target))
         if script is not None:

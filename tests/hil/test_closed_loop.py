@@ -59,22 +59,22 @@ def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long, request):
     method, _, a = idle_long
     if method == "rls":
         request.applymarker(pytest.mark.xfail(strict=True, reason=(
-            "not met yet: RLS 1.85 -> 1.40 Nm (24 %): it learns inside the first hold, so 1-3 already "
-            "track; the converged figure is held up by the pack heating within each hold and the EMS's "
-            "+-2 % map error; see issue 5")))
+            "not met: RLS tracks within 0.70 Nm over engagements 1-3 already (it learns the unit's "
+            "deviation inside the first hold; the paper's converged figure is 3.745 Nm), so 30-32 "
+            "(0.52 Nm) are 26 % better, not 60 %; see issue 5")))
     start = metrics.tracking_rms_nm(a, range(1, 4))
     converged = metrics.tracking_rms_nm(a, range(30, 33))
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
 
 
-@pytest.mark.xfail(strict=True, reason="not met yet (alpha; beta is met): worst after engagement 10 "
-                   "independent 4.7 % / 0.032 bar, RLS 3.9 % / 0.034 bar. Independent, measured apart: with a "
-                   "clutch of constant friction still 4.6 %: the EMS's +-2 % map error goes straight into "
-                   "T_ec_hat (unobservable at idle: no net torque period at standstill), and the touch "
-                   "point's drift within a burst leaves beta_hat ~0.02 bar behind, alpha_hat following it "
-                   "along the alpha-beta valley; see issue 5 and the tptm module docstring")
-def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long):
+def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long, request):
     method, _, a = idle_long
+    if method == "independent":
+        request.applymarker(pytest.mark.xfail(strict=True, reason=(
+            "not met yet: worst alpha error after engagement 10 3.04 % (beta 0.011 bar). With an exact "
+            "engine torque 0.75 %: the rest is the EMS's +-2 % relative map error, unobservable at "
+            "idle (no net torque period at standstill), and its +-1 Nm offset's change within an "
+            "engagement after the map's zero was measured; see issue 5")))
     worst_a = worst_b = 0.0
     for n in range(10, metrics.engagements(a) + 1):
         da, db = metrics.learned_error(a, metrics.closed_tick(a, n))

@@ -41,6 +41,7 @@ from clutchd.core.gate import GateParams
 from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
 from clutchd.core.netorque import DrivelineParams, NetTorqueEstimator, NetTorqueParams
 from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
+from clutchd.core.packtemp import PackTemperature, PackThermalParams
 from clutchd.core.schema import require
 from clutchd.core.slip import SlipDetector, SlipParams
 from clutchd.core.tptm import MonotoneMap, OpenClutchZero, TptmAdaptation, TptmParams
@@ -56,6 +57,7 @@ class ControllerParams:
     observer: ObserverParams = ObserverParams()
     slip: SlipParams = SlipParams()
     tptm: TptmParams = TptmParams()
+    pack_thermal: PackThermalParams = PackThermalParams()
     feedforward: FeedforwardParams = FeedforwardParams()
     gate: GateParams = GateParams()
     fallback: FallbackParams = FallbackParams()
@@ -73,9 +75,10 @@ class ControllerParams:
 class Controller:
     """The functional core: ``step(inp) -> out`` once per tick of ``dt_s``."""
 
-    __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "zero", "adaptation", "feedforward", "out",
-                 "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
-                 "_p_applied_max", "_holdoff_ticks", "_since_delivered", "_from_release", "_applied_seen")
+    __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "zero", "pack", "adaptation", "feedforward",
+                 "out", "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
+                 "_p_applied_max", "_oil_min", "_oil_max", "_holdoff_ticks", "_since_delivered", "_from_release",
+                 "_applied_seen")
 
     def __init__(self, params: ControllerParams, dt_s: float, learned: LearnedState | None = None) -> None:
         require(dt_s > 0.0, f"dt_s must be > 0, got {dt_s}")
@@ -91,6 +94,7 @@ class Controller:
         self.observer = ClutchTorqueObserver(params.observer, params.driveline.J_e_kgm2, dt_s)
         self.detector = SlipDetector(params.slip, dt_s, state.engagements)
         self.zero = OpenClutchZero(params.tptm, dt_s)
+        self.pack = PackTemperature(params.pack_thermal, params.tptm.temp_ref_degc, dt_s)
         fn = MonotoneMap(params.tptm.pressure_bar, params.tptm.torque_nm, "tptm")
         self.adaptation = TptmAdaptation(params.tptm, fn, self.observer.coeffs, dt_s, state.alpha, state.beta_bar,
                                          state.lambda_bar, state.delta_bar, state.n_delta, state.m_lambda,
@@ -99,6 +103,7 @@ class Controller:
         self._l_min, self._l_max = params.netorque.l_min, params.netorque.l_max
         self._torque_req_max = params.feedforward.torque_abs_max_nm
         self._p_applied_max = params.gate.p_max_bar
+        self._oil_min, self._oil_max = params.tptm.oil_temp_min_degc, params.tptm.oil_temp_max_degc
         self._holdoff_ticks = ticks_covering(params.tptm.command_holdoff_s, dt_s)
         self._since_delivered = 0        # ticks with clutchd's command on the bus, up to the hold-off
         self._from_release = False       # a released clutch since the last fault (module doc)
@@ -140,6 +145,11 @@ class Controller:
             mode_req == MODE_REQ_OPEN or mode_req == MODE_REQ_LOCK
             or (mode_req == MODE_REQ_SLIP and abs(torque_req) <= self._torque_req_max))
 
+        # oil temperature: only a believable one (NaN: the consumers keep the last)
+        oil_temp = inp.oil_temp_degc
+        if not self._oil_min <= oil_temp <= self._oil_max:
+            oil_temp = math.nan
+
         # 3. net torque: T_e = l * T_e_nom (N7-N22); a non-finite l (never expected) keeps the last one
         l_used = self.netorque.step(inp)
         if self._l_min <= l_used <= self._l_max:
@@ -166,16 +176,18 @@ class Controller:
             # the map's zero: T_ec_hat with the clutch released on an open request
             self.zero.step(detector.released and mode_req == MODE_REQ_OPEN and request_ok, detector.torque_nm,
                            1 if w_e >= w_m else -1)
-            adaptation.step(p_applied, self.zero.correct(detector.torque_nm, detector.direction),
-                            data_ok and self._from_release, inp.oil_temp_degc)
+            torque = self.zero.correct(detector.torque_nm, detector.direction)
+            # the pack's heat: the pressure-made torque times the slip
+            factor = self.pack.step(torque * abs(w_e - w_m) if detector.engaged else 0.0, oil_temp)
+            adaptation.step(p_applied, torque, data_ok and self._from_release, oil_temp, factor)
         else:
             self._from_release = False
-            # frozen: no detection, no adaptation; the actuator model still follows p_t
-            adaptation.step(p_applied, 0.0, False, inp.oil_temp_degc)
+            # frozen: no detection, no adaptation; the actuator model still follows p_t, the pack cools
+            adaptation.step(p_applied, 0.0, False, oil_temp, self.pack.step(0.0, oil_temp))
 
         # 7. feedforward (W37-W39 corrected), rate-limited; fallback on an invalid request
         self.feedforward.step(request_ok, mode_req, torque_req, adaptation.alpha, adaptation.beta,
-                              adaptation.touch_point_bar())
+                              adaptation.touch_point_bar(), adaptation.actuator.half_play_bar)
 
         # 8. outputs
         self._write_outputs(frozen=not measurements_ok)
@@ -202,11 +214,14 @@ class Controller:
 
     def learned_state(self) -> LearnedState:
         """Snapshot of the learned values for persistence (method.md 6)."""
-        ind = self.adaptation.independent
-        rls = self.adaptation.rls
+        adaptation = self.adaptation
+        ind, rls = adaptation.independent, adaptation.rls
         net = self.netorque
+        # alpha and the pressures at TptmParams.temp_ref_degc (packtemp.py, TptmParams.touch_point_per_k_bar)
+        beta = adaptation.beta_at_reference(ind.beta)
         return LearnedState(version=LEARNED_STATE_VERSION, config_key=self._config_key, alpha=ind.alpha,
-                            beta_bar=ind.beta, lambda_bar=ind.lambda_bar, delta_bar=ind.delta_bar,
-                            n_delta=ind.n_delta, m_lambda=ind.m_lambda, rls_x=(rls.alpha, rls.beta),
+                            beta_bar=beta, lambda_bar=ind.lambda_n + beta,
+                            delta_bar=adaptation.at_reference(ind.delta_bar), n_delta=ind.n_delta,
+                            m_lambda=ind.m_lambda, rls_x=(rls.alpha, adaptation.beta_at_reference(rls.beta)),
                             rls_p=((rls.p11, rls.p12), (rls.p12, rls.p22)), l_hat=net.l_hat, l_avg=net.l_avg,
                             n_periods=net.n_periods, engagements=self.detector.count)

@@ -21,6 +21,23 @@ sign of the transmitted torque follows the slip, slip.py). p_t is clamped to
 lambda_n + beta_hat; a lock request gives ``p_lock_bar``. At or below the CPM's
 dead-zone pressure the solenoid gets the CPM's lowest current (off), not the
 end of the dead zone (h_n^-1 of the floor pressure is ambiguous there).
+
+Departure, the valve's play inverted (``play_compensation``): beta_hat is the
+shift of the chain on the rising branch (method.md 3), so W37 gives the command
+that makes T_ec_t with the valve dragged up. To *lower* the pressure the command
+must cross the play first: the valve (tptm.ActuatorModel) moves down only once
+p_t is h/2 below it, so a hold whose torque has to come down (the pack's friction
+rising as it heats, alpha_hat following it) would see its command creep down
+inside the play and the torque rise regardless (on the virtual vehicle's idle
+holds +2-5 Nm by their end). With the play inverted the command is
+
+    p_t = p_W37         while the valve must go up or stay (rising branch)
+    p_t = p_W37 - h     once it must come down (falling branch: the valve is h/2
+                        above p_t, there where p_W37 - h/2 wants it)
+
+switching branch when the wanted valve position p_W37 - h/2 leaves the modelled
+valve by more than ``play_deadband_bar`` (no command chatter on alpha_hat's
+noise). h is the adapters' nominal play at the oil temperature.
 """
 
 from __future__ import annotations
@@ -48,6 +65,10 @@ class FeedforwardParams:
     prefill: bool = param(False, doc="open request: hold p_t just below the learned touch point instead of 0")
     prefill_margin_bar: float = param(0.2, 0.0, 10.0, "bar", "pre-fill pressure = touch point - this")
     torque_abs_max_nm: float = param(2000.0, 1.0, None, "Nm", "a larger |torque request| is treated as invalid")
+    play_compensation: bool = param(True, doc="torque mode: invert the valve's play (module docstring)")
+    play_deadband_bar: float = param(0.01, 0.0, 1.0, "bar",
+                                     "the wanted valve position must leave the modelled one by more than this to "
+                                     "switch branch")
 
     def __post_init__(self) -> None:
         validate_monotone_table("cpm", self.cpm_current_ma, self.cpm_pressure_bar)
@@ -72,7 +93,7 @@ class Feedforward:
     """Target pressure and current per clutch mode request, clamped and rate-limited."""
 
     __slots__ = ("params", "fallback", "fn", "hn", "p_bar", "current_ma", "ctrl_mode",
-                 "_up", "_down", "_fallback_step")
+                 "play_offset_bar", "_up", "_down", "_fallback_step", "_valve_bar", "_falling")
 
     def __init__(self, params: FeedforwardParams, fallback: FallbackParams, fn: MonotoneMap, dt_s: float) -> None:
         self.params = params
@@ -85,6 +106,9 @@ class Feedforward:
         self.p_bar = fallback.pressure_bar
         self.current_ma = self.current_for_pressure(self.p_bar)
         self.ctrl_mode = CTRL_FALLBACK
+        self._valve_bar = 0.0           # the valve position the commands so far leave (play model)
+        self._falling = False           # torque mode on the falling branch of the play
+        self.play_offset_bar = 0.0      # what the play inversion added to W37 this tick (0 or -h)
 
     def current_for_pressure(self, p_bar: float) -> float:
         """W39: c_t = h_n^-1(p_t); at or below the CPM floor pressure the lowest current."""
@@ -94,12 +118,13 @@ class Feedforward:
         return hn.inverse(p_bar)
 
     def step(self, request_ok: bool, mode_req: float, torque_req_nm: float, alpha: float, beta_bar: float,
-             touch_point_bar: float) -> float:
+             touch_point_bar: float, play_half_bar: float = 0.0) -> float:
         """One tick; returns p_t (also ``p_bar``), sets ``current_ma`` and ``ctrl_mode``.
 
         ``request_ok`` False: ramp to the fallback pressure (CTRL_FALLBACK). Else
         ``mode_req`` must be one of MODE_REQ_* and, for slip, ``torque_req_nm``
-        finite (the controller checks both).
+        finite (the controller checks both). ``play_half_bar``: h/2 of the valve's
+        play now (module docstring).
         """
         p = self.params
         if not request_ok:
@@ -115,6 +140,15 @@ class Feedforward:
             else:
                 mode = CTRL_TORQUE
                 target = pressure_for_torque(self.fn, abs(torque_req_nm), alpha, beta_bar)
+                if p.play_compensation:
+                    # the valve wanted at target - h/2; cross the play to bring it down
+                    wanted = target - play_half_bar - self._valve_bar
+                    if wanted < -p.play_deadband_bar:
+                        self._falling = True
+                    elif wanted > p.play_deadband_bar:
+                        self._falling = False
+                    self.play_offset_bar = -2.0 * play_half_bar if self._falling else 0.0
+                    target += self.play_offset_bar
             # clamp, as min(max(target, p_min), p_max) (a NaN passes through)
             target = p.p_min_bar if p.p_min_bar > target else target
             target = p.p_max_bar if p.p_max_bar < target else target
@@ -124,6 +158,14 @@ class Feedforward:
         change = -down if -down > change else change
         p_t = previous + (up if up < change else change)
         self.p_bar = p_t
+        if mode != CTRL_TORQUE:
+            self._falling = False
+            self.play_offset_bar = 0.0
+        # the valve follows p_t only beyond +-h/2 (tptm.ActuatorModel, without its dead time)
+        if p_t - self._valve_bar > play_half_bar:
+            self._valve_bar = p_t - play_half_bar
+        elif self._valve_bar - p_t > play_half_bar:
+            self._valve_bar = p_t + play_half_bar
         if p_t != previous:     # c_t is a function of p_t alone (W39)
             self.current_ma = self.current_for_pressure(p_t)
         self.ctrl_mode = mode

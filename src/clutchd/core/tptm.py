@@ -36,22 +36,26 @@ play modelled every slip sample is aligned (``ActuatorModel``): the same run end
 within 1 % and 0.035 bar (both methods). The width is nominal, so falling-branch samples keep an
 error of (h_true - h) f_n'.
 
-Known limits, measured on the virtual vehicle's 60-engagement idle run (issue 5;
-independent method, worst |error| against the truth once clutchd has closed each
-of engagements 10-60; the map's zero subtracted, ``OpenClutchZero``):
-  * T_ec_hat is the engine ECU's torque minus inertia (W8), so it carries that
-    torque's map error. Its offset is the map's zero and is removed; its relative
-    part (the EMS's +-2 %, period 173 s) is unobservable at idle (no net torque
-    period at standstill) and goes straight into alpha_hat.
-  * The touch point drifts within a burst (-0.01 bar per engagement as the oil
-    warms); W27's average leaves beta_hat ~0.02 bar behind, and alpha_hat follows
-    along the alpha-beta valley (at constant torque d(beta)/d(ln alpha) = f_n/f_n',
-    ~1.6 bar at 60 Nm).
-  * The model is one (alpha, beta) per clutch state, but a slipping pack heats
-    within one engagement (friction +3-6 % over one 3 s idle hold, recovering in
-    the rest): alpha_hat lags the rise in the hold.
-  With all three: 4.7 % and 0.032 bar; with a clutch of constant friction 4.6 % and
-  0.035 bar.
+What the model leaves out, and what clutchd adds (departures, not in the papers),
+each measured on the virtual vehicle's 60-engagement idle run (issue 5; worst
+|error| against the truth once clutchd has closed each of engagements 10-60):
+  * The map's zero (``OpenClutchZero``): T_ec_hat is the engine ECU's torque minus
+    inertia (W8), so an offset of that torque reads as torque the pressure did
+    not make, and the adapters learned it as a shift (a 2 Nm offset: beta -0.09 bar,
+    the hold 6 % off its request). It is measured with the clutch released and
+    subtracted.
+  * Temperature (``touch_point_per_k_bar``, packtemp.py): the touch point drifts
+    with the oil temperature (-0.01 bar per engagement as the oil warms over a
+    burst, +0.06 bar after a rest that cooled it) and the pack's friction rises
+    3-6 % within one 3 s hold as it heats. One (alpha, beta) per clutch state
+    followed both with a lag: alpha 4.7 %, beta 0.032 bar with both unmodelled.
+    beta_hat now moves with the measured oil temperature by a nominal
+    sensitivity, and alpha is scaled by the friction the pack's predicted
+    temperature implies; the adapters learn the rest (alpha and beta at
+    ``temp_ref_degc``): independent 3.0 % / 0.011 bar, RLS 2.3 % / 0.027 bar.
+  * What remains is the engine torque's relative map error (the EMS's +-2 %),
+    unobservable at idle (no net torque period at standstill): with an exact
+    engine torque 0.75 % / 0.010 bar (independent) and 0.49 % / 0.016 bar (RLS).
 
 Two adapters run side by side on the same data; ``TptmParams.method`` selects
 which one the feedforward uses (the other is telemetry / a comparison).
@@ -270,6 +274,15 @@ class TptmParams:
                                      "no adaptation while clutchd's commands do not reach the bus, nor for "
                                      "this long after they do again: meanwhile the actuator ECU acts on its "
                                      "timeout (de-energised), and then needs its dead time and lag")
+    temp_ref_degc: float = param(40.0, -40.0, 200.0, "degC",
+                                 "oil temperature the learned alpha and beta refer to (packtemp.py, "
+                                 "touch_point_per_k_bar)")
+    touch_point_per_k_bar: float = param(-0.01, -0.1, 0.1, "bar/K",
+                                         "nominal touch-point change per kelvin of oil temperature: beta_hat "
+                                         "follows the measured oil temperature by it between engagements; 0: "
+                                         "the papers' model")
+    oil_temp_min_degc: float = param(-40.0, -100.0, 300.0, "degC", "an oil temperature below this is not believed")
+    oil_temp_max_degc: float = param(160.0, -100.0, 300.0, "degC", "an oil temperature above this is not believed")
     zero_time_constant_s: float = param(1.0, 0.0, 600.0, "s",
                                         "time constant of the map's zero, T_ec_hat with the clutch released "
                                         "on an open request (OpenClutchZero); 0: no zero is subtracted")
@@ -288,6 +301,7 @@ class TptmParams:
         require(len(self.actuator_play_bar) == len(self.actuator_play_temp_degc),
                 "actuator_play_bar: one width per actuator_play_temp_degc point")
         require(all(0.0 <= h < 2.0 for h in self.actuator_play_bar), "actuator_play_bar: widths must be in [0, 2) bar")
+        require(self.oil_temp_min_degc < self.oil_temp_max_degc, "oil_temp_min_degc must be < oil_temp_max_degc")
 
 
 def clip(x: float, lo: float, hi: float) -> float:
@@ -368,13 +382,19 @@ class ActuatorModel:
         p_a = self.p_bar = self._a * self.p_bar + self._b * (valve + half)
         return p_a
 
+    @property
+    def half_play_bar(self) -> float:
+        """h/2 of the nominal play at the last oil temperature."""
+        return self._half_bar
+
 
 class IndependentAdapter:
     """Independent estimation of beta (moving averages W26-W28) and alpha (gradient W29-W32)."""
 
     __slots__ = ("fn", "lambda_n", "dt_s", "_p", "alpha_min", "alpha_max", "beta_min", "beta_max",
                  "_f_value", "_f_slope", "phi_nm", "phi_slope_nm_per_bar", "eps_nm", "alpha", "beta", "lambda_bar",
-                 "delta_bar", "n_delta", "m_lambda", "_n", "_s_pp", "_s_pq", "_s_qq", "_s_tp", "_s_tq", "_w_sum", "_rho_bar")
+                 "delta_bar", "n_delta", "m_lambda", "_n", "_s_pp", "_s_pq", "_s_qq", "_s_tp", "_s_tq", "_w_sum",
+                 "_rho_bar")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
                  alpha: float, beta: float, lambda_bar: float, delta_bar: float, n_delta: int,
@@ -403,12 +423,14 @@ class IndependentAdapter:
         self._w_sum = 0.0
         self._rho_bar = 0.0
 
-    def step(self, p_a_bar: float, torque_nm: float, data_ok: bool) -> bool:
-        """One tick; returns True if alpha or the band averages were updated."""
+    def step(self, p_a_bar: float, torque_nm: float, data_ok: bool, friction_factor: float = 1.0) -> bool:
+        """One tick; returns True if alpha or the band sums were updated. ``friction_factor``: phi_mu
+        of packtemp.py, the model T = alpha phi_mu f_n(p - beta)."""
         f_z, df_z = self.fn.value_and_slope(p_a_bar - self.beta)
-        # aligned regressor phi = F[f_n(p_a - beta_hat)] (W29) and its slope F[f_n'(p_a - beta_hat)]
-        phi = self._f_value.step(f_z)
-        slope = self._f_slope.step(df_z)
+        # aligned regressor phi = phi_mu F[f_n(p_a - beta_hat)] (W29) and its slope phi_mu F[f_n'(p_a - beta_hat)]
+        # (phi_mu changes over seconds, F within a tenth of one: F[phi_mu f] = phi_mu F[f])
+        phi = friction_factor * self._f_value.step(f_z)
+        slope = friction_factor * self._f_slope.step(df_z)
         self.phi_nm = phi
         self.phi_slope_nm_per_bar = slope
         if not data_ok:
@@ -441,6 +463,13 @@ class IndependentAdapter:
             self._rho_bar += weight / self._w_sum * (slope / phi - self._rho_bar)
             updated = True
         return updated
+
+    def shift_beta(self, d_beta_bar: float) -> None:
+        """Move the learned intercepts by ``d_beta_bar`` (the touch point's known oil temperature drift)."""
+        beta = clip(self.beta + d_beta_bar, self.beta_min, self.beta_max)
+        self.delta_bar += beta - self.beta
+        self.beta = beta
+        self.lambda_bar = self.lambda_n + beta
 
     def end_engagement(self) -> None:
         """W26-W28 at the end of an engagement: the band's line, its intercept averaged (module docstring)."""
@@ -499,12 +528,16 @@ class RlsAdapter:
         self.k_alpha = 0.0
         self.k_beta = 0.0
 
-    def step(self, p_a_bar: float, torque_nm: float, data_ok: bool) -> bool:
-        """One tick; returns True if x was updated."""
+    def shift_beta(self, d_beta_bar: float) -> None:
+        """Move beta by ``d_beta_bar`` (the touch point's known oil temperature drift)."""
+        self.beta = clip(self.beta + d_beta_bar, self.beta_min, self.beta_max)
+
+    def step(self, p_a_bar: float, torque_nm: float, data_ok: bool, friction_factor: float = 1.0) -> bool:
+        """One tick; returns True if x was updated. ``friction_factor`` as for the independent method."""
         f_z, df_z = self.fn.value_and_slope(p_a_bar - self.beta)
-        # W21 aligned: dg/dalpha = F[f_n(p - beta)], dg/dbeta = -alpha F[f_n'(p - beta)]
-        h1 = self._f_value.step(f_z)
-        h2 = -self.alpha * self._f_slope.step(df_z)
+        # W21 aligned: dg/dalpha = phi_mu F[f_n(p - beta)], dg/dbeta = -alpha phi_mu F[f_n'(p - beta)]
+        h1 = friction_factor * self._f_value.step(f_z)
+        h2 = -self.alpha * friction_factor * self._f_slope.step(df_z)
         if not data_ok or (h1 == 0.0 and h2 == 0.0):
             return False
         p = self._p
@@ -596,7 +629,8 @@ class OpenClutchZero:
 class TptmAdaptation:
     """Both adapters on one actuator model; ``alpha``/``beta`` are those of the selected method."""
 
-    __slots__ = ("fn", "actuator", "independent", "rls", "use_rls", "alpha", "beta", "active",
+    __slots__ = ("fn", "actuator", "independent", "rls", "use_rls", "friction_factor", "alpha", "beta", "active",
+                 "oil_temp_degc", "_beta_per_k", "_temp_ref_degc",
                  "implausible", "_reverse_max_nm", "_capacity_gain", "_capacity_shift_bar", "_capacity_margin_nm")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
@@ -609,6 +643,10 @@ class TptmAdaptation:
                                               n_delta, m_lambda)
         self.rls = RlsAdapter(params, fn, coeffs, dt_s, rls_x, rls_p)
         self.use_rls = params.method == "rls"
+        self.friction_factor = 1.0
+        self._beta_per_k = params.touch_point_per_k_bar
+        self._temp_ref_degc = params.temp_ref_degc
+        self.oil_temp_degc = params.temp_ref_degc     # the oil temperature the adapters' beta refers to
         self.active = False
         self.implausible = 0              # samples rejected as contradicting physics
         self._reverse_max_nm = params.reverse_torque_max_nm
@@ -618,11 +656,16 @@ class TptmAdaptation:
 
     def _select(self) -> None:
         source = self.rls if self.use_rls else self.independent
-        self.alpha = source.alpha
+        self.alpha = source.alpha * self.friction_factor
         self.beta = source.beta
 
-    def step(self, p_t_bar: float, torque_nm: float, data_ok: bool, oil_temp_degc: float = math.nan) -> None:
+    def step(self, p_t_bar: float, torque_nm: float, data_ok: bool, oil_temp_degc: float = math.nan,
+             friction_factor: float = 1.0) -> None:
         """One tick: actuator model, both adapters; ``active`` = the selected one updated.
+
+        ``alpha`` is the selected adapter's slope gain times ``friction_factor`` (phi_mu of
+        packtemp.py): the slope of the map at this instant, what the feedforward inverts;
+        the adapters' own alpha is the slow part they learn and persist.
 
         A sample that no clutch within the bounds could produce is rejected (counted in
         ``implausible``), not learned from: torque against the slip direction, or above
@@ -630,18 +673,34 @@ class TptmAdaptation:
         alpha_max f_n(A[p_t] - beta_min).
         """
         p_a = self.actuator.step(p_t_bar, oil_temp_degc)
+        # the touch point follows the oil temperature: beta by its nominal sensitivity (a missing one: unchanged)
+        if oil_temp_degc != self.oil_temp_degc and math.isfinite(oil_temp_degc):
+            d_beta = self._beta_per_k * (oil_temp_degc - self.oil_temp_degc)
+            self.oil_temp_degc = oil_temp_degc
+            self.independent.shift_beta(d_beta)
+            self.rls.shift_beta(d_beta)
         if data_ok and not (-self._reverse_max_nm <= torque_nm <= self._capacity_gain * self.fn.value(
                 p_a - self._capacity_shift_bar) + self._capacity_margin_nm):
             self.implausible += 1
             data_ok = False
-        independent_active = self.independent.step(p_a, torque_nm, data_ok)
-        rls_active = self.rls.step(p_a, torque_nm, data_ok)
+        independent_active = self.independent.step(p_a, torque_nm, data_ok, friction_factor)
+        rls_active = self.rls.step(p_a, torque_nm, data_ok, friction_factor)
+        self.friction_factor = friction_factor
         self.active = rls_active if self.use_rls else independent_active
         self._select()
 
     def end_engagement(self) -> None:
         self.independent.end_engagement()
         self._select()
+
+    def at_reference(self, pressure_bar: float) -> float:
+        """A learned pressure (beta, lambda, delta) moved from the current oil temperature to
+        ``temp_ref_degc``, the one persisted values refer to."""
+        return pressure_bar - self._beta_per_k * (self.oil_temp_degc - self._temp_ref_degc)
+
+    def beta_at_reference(self, beta_bar: float) -> float:
+        """``at_reference`` for a beta, kept on its bounds."""
+        return clip(self.at_reference(beta_bar), self.independent.beta_min, self.independent.beta_max)
 
     def touch_point_bar(self) -> float:
         """Learned touch point in target pressure, lambda_n + beta_hat (pre-fill reference)."""
