@@ -93,9 +93,9 @@ def drives():
     return out
 
 
-# On this scenario's seed l = 1.447 / 1.010 / 0.680 for c = 0.7 / 1.0 / 1.5; over its seeds 0-9
-# (`python benchmarks/drive_seeds.py`) within 0.05 of 1/c on every one, worst -0.039 / +0.024 /
-# +0.014, the accepted periods' l_k c averaging 1.003 / 1.003 / 1.016.
+# On this scenario's seed l = 1.453 / 1.005 / 0.680 for c = 0.7 / 1.0 / 1.5; over its seeds 0-9
+# (`python benchmarks/drive_seeds.py`) within 0.05 of 1/c on every one, worst +0.041 / +0.017 /
+# +0.014, the accepted periods' l_k c averaging 1.006 / 1.005 / 1.016.
 @pytest.mark.parametrize("c", [0.7, 1.0, 1.5])
 def test_drive_torque_constant_converges_to_one_over_c(drives, c):
     a = drives[c]
