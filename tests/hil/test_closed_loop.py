@@ -55,13 +55,30 @@ def test_idle_slip_tracking_converged(idle_long):
     assert converged <= TRACK_CONVERGED_MAX_NM
 
 
+# Issue 5's figures not met yet, by (test, method): strict xfails, so meeting one fails the suite
+# until it is taken off this list.
+NOT_MET = {
+    ("tracking", "rls"): (
+        "RLS tracks within 0.70 Nm over engagements 1-3 already (it learns the unit's deviation inside "
+        "the first hold; the paper's converged figure is 3.745 Nm), so 30-32 (0.52 Nm) are 26 % better, "
+        "not 60 %; see issue 5"),
+    ("learned", "independent"): (
+        "worst alpha error after engagement 10 3.04 % (beta 0.011 bar). With an exact engine torque "
+        "0.75 %: the rest is the EMS's +-2 % relative map error, unobservable at idle (no net torque "
+        "period at standstill), and its +-1 Nm offset's change within an engagement after the map's "
+        "zero was measured; see issue 5"),
+}
+
+
+def _not_met(request, test: str, method: str) -> None:
+    reason = NOT_MET.get((test, method))
+    if reason:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=f"not met yet: {reason}"))
+
+
 def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long, request):
     method, _, a = idle_long
-    if method == "rls":
-        request.applymarker(pytest.mark.xfail(strict=True, reason=(
-            "not met: RLS tracks within 0.70 Nm over engagements 1-3 already (it learns the unit's "
-            "deviation inside the first hold; the paper's converged figure is 3.745 Nm), so 30-32 "
-            "(0.52 Nm) are 26 % better, not 60 %; see issue 5")))
+    _not_met(request, "tracking", method)
     start = metrics.tracking_rms_nm(a, range(1, 4))
     converged = metrics.tracking_rms_nm(a, range(30, 33))
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
@@ -69,12 +86,7 @@ def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long, request):
 
 def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long, request):
     method, _, a = idle_long
-    if method == "independent":
-        request.applymarker(pytest.mark.xfail(strict=True, reason=(
-            "not met yet: worst alpha error after engagement 10 3.04 % (beta 0.011 bar). With an exact "
-            "engine torque 0.75 %: the rest is the EMS's +-2 % relative map error, unobservable at "
-            "idle (no net torque period at standstill), and its +-1 Nm offset's change within an "
-            "engagement after the map's zero was measured; see issue 5")))
+    _not_met(request, "learned", method)
     worst_a = worst_b = 0.0
     for n in range(10, metrics.engagements(a) + 1):
         da, db = metrics.learned_error(a, metrics.closed_tick(a, n))
