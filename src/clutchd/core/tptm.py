@@ -9,6 +9,8 @@ Symbols and units:
     f_n       nominal TPTM, a monotone table, zero at and below lambda_n  Nm(bar)
     lambda_n  x-intercept of f_n (last table pressure with zero torque)   bar
     alpha     slope gain, beta parallel shift of the x-axis: T = alpha f_n(p_t - beta)   -, bar
+    phi_mu    friction factor of the pack's predicted temperature (packtemp.py):
+              T = alpha phi_mu f_n(p_t - beta), alpha and beta learned at temp_ref_degc   -
     F[.]      the observer's own filter w0^2/(s+w0)^2 (observer.ObserverFilter)
 
 Time alignment (method.md 3), what clutchd does: the *model prediction* is
