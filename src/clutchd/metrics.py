@@ -54,8 +54,8 @@ def align(result) -> Aligned:
     return Aligned(
         t_s=tick(ticks.t_s), est_nm=tick(ticks.est_clutch_torque_nm), true_nm=col("clutch_torque_nm"),
         req_nm=col("clutch_torque_req_nm"), mode_req=col("clutch_mode_req"), locked=col("locked"),
-        engagement=col("engagement_index"), slip_engaged=tick(ticks.slip_engaged), alpha_hat=tick(ticks.slope_gain),
-        beta_hat=tick(ticks.parallel_shift_bar), l_hat=tick(ticks.torque_constant),
+        engagement=col("engagement_index"), slip_engaged=tick(ticks.slip_engaged),
+        alpha_hat=tick(ticks.slope_gain), beta_hat=tick(ticks.parallel_shift_bar), l_hat=tick(ticks.torque_constant),
         alpha_true=col("alpha"), beta_true=col("beta_bar"), l_true=col("torque_constant"))
 
 

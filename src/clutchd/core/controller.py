@@ -168,17 +168,18 @@ class Controller:
         if measurements_ok:
             # 5. slip-engagement detection (W14-W16), torque signed by the slip direction
             detector = self.detector
-            data_ok = detector.step(p_applied, w_e - w_m, t_ec_hat, observer.settled)
+            slip_rad_s = w_e - w_m
+            data_ok = detector.step(p_applied, slip_rad_s, t_ec_hat, observer.settled)
             self._from_release = commanded and (self._from_release or detector.released)
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
                 adaptation.end_engagement()
             # the map's zero: T_ec_hat with the clutch released on an open request
             self.zero.step(detector.released and mode_req == MODE_REQ_OPEN and request_ok, detector.torque_nm,
-                           1 if w_e >= w_m else -1)
+                           detector.slip_direction)
             torque = self.zero.correct(detector.torque_nm, detector.direction)
             # the pack's heat: the pressure-made torque times the slip
-            factor = self.pack.step(torque * abs(w_e - w_m) if detector.engaged else 0.0, oil_temp)
+            factor = self.pack.step(torque * abs(slip_rad_s) if detector.engaged else 0.0, oil_temp)
             adaptation.step(p_applied, torque, data_ok and self._from_release, oil_temp, factor)
         else:
             self._from_release = False

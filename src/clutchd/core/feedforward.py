@@ -45,7 +45,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from clutchd.core.schema import param, require, table
-from clutchd.core.tptm import MonotoneMap, validate_monotone_table
+from clutchd.core.tptm import MonotoneMap, validate_monotone_table, valve_after
 from clutchd.core.types import CTRL_FALLBACK, CTRL_LOCKED, CTRL_OPEN, CTRL_TORQUE, MODE_REQ_LOCK, MODE_REQ_OPEN
 
 
@@ -162,10 +162,7 @@ class Feedforward:
             self._falling = False
             self.play_offset_bar = 0.0
         # the valve follows p_t only beyond +-h/2 (tptm.ActuatorModel, without its dead time)
-        if p_t - self._valve_bar > play_half_bar:
-            self._valve_bar = p_t - play_half_bar
-        elif self._valve_bar - p_t > play_half_bar:
-            self._valve_bar = p_t + play_half_bar
+        self._valve_bar = valve_after(self._valve_bar, p_t, play_half_bar)
         if p_t != previous:     # c_t is a function of p_t alone (W39)
             self.current_ma = self.current_for_pressure(p_t)
         self.ctrl_mode = mode

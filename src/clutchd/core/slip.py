@@ -57,14 +57,15 @@ class SlipDetector:
     After ``step``: ``data_ok`` (use this tick's data), ``engaged``, the one-tick
     events ``started`` / ``ended`` (both can be True on a direction change:
     the old engagement ended, a new one started), ``direction`` of the current
-    or last engagement (+1 engine faster than motor, -1 otherwise), ``released``
+    or last engagement (+1 engine faster than motor, -1 otherwise), ``slip_direction``
+    the same of this tick's slip, ``released``
     (open and slipping, see the module docstring) and
     ``torque_nm`` = sign(w_e - w_m) * T_ec_hat, the transmitted torque the
     adapters use.
     """
 
     __slots__ = ("params", "_hold_off_ticks", "count", "engaged", "data_ok", "started", "ended",
-                 "direction", "torque_nm", "released", "_gap_ticks")
+                 "direction", "slip_direction", "torque_nm", "released", "_gap_ticks")
 
     def __init__(self, params: SlipParams, dt_s: float, count: int = 0) -> None:
         self.params = params
@@ -75,6 +76,7 @@ class SlipDetector:
         self.started = False
         self.ended = False
         self.direction = 1
+        self.slip_direction = 1
         self.torque_nm = 0.0
         self.released = False
         self._gap_ticks = 0
@@ -82,7 +84,7 @@ class SlipDetector:
     def step(self, p_t_bar: float, slip_rad_s: float, t_ec_hat_nm: float, estimate_ok: bool) -> bool:
         """One tick; returns ``data_ok``. NaN inputs fail every comparison, so they give no data."""
         p = self.params
-        direction = 1 if slip_rad_s >= 0.0 else -1
+        direction = self.slip_direction = 1 if slip_rad_s >= 0.0 else -1
         torque = direction * t_ec_hat_nm
         self.torque_nm = torque
         # W14, W15

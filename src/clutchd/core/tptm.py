@@ -323,6 +323,16 @@ def interpolate_clamped(x_table: tuple[float, ...], y_table: tuple[float, ...], 
     return y_table[i] + (y_table[i + 1] - y_table[i]) * (x - x_table[i]) / (x_table[i + 1] - x_table[i])
 
 
+def valve_after(valve_bar: float, command_bar: float, half_bar: float) -> float:
+    """The valve output once ``command_bar`` acts on it through a play of half width ``half_bar``:
+    unchanged while |command - valve| <= h/2, else dragged along (h/2 behind the command)."""
+    if command_bar - valve_bar > half_bar:
+        return command_bar - half_bar
+    if valve_bar - command_bar > half_bar:
+        return command_bar + half_bar
+    return valve_bar
+
+
 class ActuatorModel:
     """A[p_t]: dead time (whole ticks), valve play of width h(theta_oil), first-order lag; the alignment model.
 
@@ -376,11 +386,7 @@ class ActuatorModel:
             self._half_bar = 0.5 * interpolate_clamped(self._play_temp, self._play_width, oil_temp_degc)
         # play: p_v is dragged along only beyond +-h/2
         half = self._half_bar
-        valve = self._valve_bar
-        if delayed - valve > half:
-            valve = self._valve_bar = delayed - half
-        elif valve - delayed > half:
-            valve = self._valve_bar = delayed + half
+        valve = self._valve_bar = valve_after(self._valve_bar, delayed, half)
         p_a = self.p_bar = self._a * self.p_bar + self._b * (valve + half)
         return p_a
 
