@@ -290,6 +290,8 @@ control:
     zero_time_constant_s: 1.0
     zero_max_nm: 5.0
     zero_settle_s: 1.0
+    zero_trend_time_constant_s: 4.0
+    zero_trend_horizon_s: 10.0
     independent:
       band_lo_nm: 8.0
       band_hi_nm: 60.0

@@ -6,12 +6,14 @@ only the sampled engine torque (with 2 Nm noise) and the quantized engine speed.
 """
 
 import math
+from dataclasses import replace
 
+import numpy as np
 import pytest
 from clutch_synth import PROFILE_A, PROFILE_B, EngineClutchRig, Pipeline, ramp_profile, run_engagements
 
 from clutchd.core.slip import SlipParams
-from clutchd.core.tptm import ActuatorModel, RlsParams, TptmParams
+from clutchd.core.tptm import ActuatorModel, OpenClutchZero, RlsParams, TptmParams
 
 TPTM = TptmParams()
 TORQUE_NOISE_NM = 2.0
@@ -177,3 +179,30 @@ def test_samples_that_contradict_physics_are_rejected_not_learned():
         assert abs(a1 / a0 - 1.0) <= 0.005 and abs(b1 - b0) <= 0.005, (method, (a0, b0), (a1, b1))
     alpha_err, beta_err = errors(learned.independent, truth)
     assert alpha_err > 0.02 and beta_err > 0.03, (clean.independent, learned.independent)
+
+
+@pytest.mark.parametrize("direction", [1, -1])
+def test_the_maps_zero_follows_a_drifting_offset_through_an_engagement(direction):
+    """An engine torque offset drifting at 0.1 Nm/s (the EMS's +-1 Nm over a minute), read with
+    0.3 Nm noise over 15 s released, then 6 s of engagement it cannot be read in: the zero
+    extrapolated by its rate ends within 0.15 Nm of the offset, the held zero (no trend) 0.6 Nm
+    off. It stops following its rate zero_trend_horizon_s after its last released tick, and a
+    sample of the other slip direction keeps its torque."""
+    dt_s, rate_nm_s = 0.01, 0.1
+    rng = np.random.default_rng(5)
+    misses = {}
+    for trend_s in (TPTM.zero_trend_time_constant_s, 0.0):
+        zero = OpenClutchZero(replace(TPTM, zero_trend_time_constant_s=trend_s), dt_s)
+        released_ticks, engaged_ticks = round(15.0 / dt_s), round(6.0 / dt_s)
+        for k in range(released_ticks + engaged_ticks):
+            offset_nm = 1.0 + rate_nm_s * k * dt_s
+            zero.step(k < released_ticks, direction * offset_nm + rng.normal(0.0, 0.3), direction)
+        misses[trend_s] = zero.correct(direction * (offset_nm + 20.0), direction) - direction * 20.0
+        assert zero.correct(5.0, -direction) == 5.0
+    assert abs(misses[TPTM.zero_trend_time_constant_s]) <= 0.15, misses
+    assert abs(misses[0.0]) >= 0.5, misses
+    zero = OpenClutchZero(TPTM, dt_s)
+    for k in range(round(60.0 / dt_s)):
+        zero.step(k * dt_s < 15.0, 1.0 + rate_nm_s * k * dt_s, 1)
+    # held (2.5 Nm), followed to the end (7 Nm, clipped at 5) or stopped at the horizon (3.5 Nm)
+    assert zero.zero_nm == pytest.approx(1.0 + rate_nm_s * (15.0 + TPTM.zero_trend_horizon_s), abs=0.1)

@@ -59,14 +59,9 @@ def test_idle_slip_tracking_converged(idle_long):
 # until it is taken off this list.
 NOT_MET = {
     ("tracking", "rls"): (
-        "RLS tracks within 0.70 Nm over engagements 1-3 already (it learns the unit's deviation inside "
-        "the first hold; the paper's converged figure is 3.745 Nm), so 30-32 (0.52 Nm) are 26 % better, "
-        "not 60 %; see issue 5"),
-    ("learned", "independent"): (
-        "worst alpha error after engagement 10 3.04 % (beta 0.011 bar). With an exact engine torque "
-        "0.75 %: the rest is the EMS's +-2 % relative map error, unobservable at idle (no net torque "
-        "period at standstill), and its +-1 Nm offset's change within an engagement after the map's "
-        "zero was measured; see issue 5"),
+        "RLS tracks within 0.57 Nm over engagements 1-3 already (it learns the unit's deviation inside "
+        "the first ramp; the paper's converged figure is 3.745 Nm), so 30-32 (0.52 Nm, set by the EMS's "
+        "+-2 % relative map error) are 8 % better, not 60 %; see issue 5"),
 }
 
 

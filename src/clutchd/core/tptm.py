@@ -45,7 +45,9 @@ each measured on the virtual vehicle's 60-engagement idle run (issue 5; worst
     inertia (W8), so an offset of that torque reads as torque the pressure did
     not make, and the adapters learned it as a shift (a 2 Nm offset: beta -0.09 bar,
     the hold 6 % off its request). It is measured with the clutch released and
-    subtracted.
+    subtracted, extrapolated through the engagement by its rate of change (the
+    EMS's offset drift inside an engagement: independent alpha 3.04 % held,
+    2.46 % extrapolated; RLS 2.31 / 2.09 %).
   * Temperature (``touch_point_per_k_bar``, packtemp.py): the touch point drifts
     with the oil temperature (-0.01 bar per engagement as the oil warms over a
     burst, +0.06 bar after a rest that cooled it) and the pack's friction rises
@@ -290,6 +292,12 @@ class TptmParams:
                                         "on an open request (OpenClutchZero); 0: no zero is subtracted")
     zero_max_nm: float = param(5.0, 0.0, 1000.0, "Nm", "bound of |zero|")
     zero_settle_s: float = param(1.0, 0.0, 600.0, "s", "released this long before T_ec_hat counts for the zero")
+    zero_trend_time_constant_s: float = param(4.0, 0.0, 600.0, "s",
+                                              "time constant of the zero's rate of change (4x "
+                                              "zero_time_constant_s: critically damped); 0: the zero is "
+                                              "held through an engagement")
+    zero_trend_horizon_s: float = param(10.0, 0.0, 600.0, "s",
+                                        "the zero follows its rate at most this long after its last released tick")
     independent: IndependentParams = IndependentParams()
     rls: RlsParams = RlsParams()
 
@@ -596,42 +604,66 @@ class OpenClutchZero:
     pressure makes. With the clutch released on an open request (slipping, no
     engagement) T_ec_hat is the pack's drag plus the engine ECU's torque offset
     (W8: T_ec_hat is that torque minus inertia), and both change slowly: the zero is
-    their exponential average (time constant ``zero_time_constant_s``, bound
-    ``zero_max_nm``) over the released ticks from ``zero_settle_s`` after the release
-    on (the idle control's transient after a release is not the zero), subtracted
-    from every sample of the next engagement in the same slip direction (the drag
-    follows the slip, the offset does not: another direction gets no zero). On the
-    virtual vehicle the EMS's +-1 Nm offset alone is +-3 % of a 30 Nm hold.
+    tracked over the released ticks from ``zero_settle_s`` after the release on (the
+    idle control's transient after a release is not the zero), subtracted from every
+    sample of the next engagement in the same slip direction (the drag follows the
+    slip, the offset does not: another direction gets no zero). On the virtual
+    vehicle the EMS's +-1 Nm offset alone is +-3 % of a 30 Nm hold.
+
+    The offset drifts (+-0.1 Nm/s on the virtual vehicle, 0.6 Nm over one engagement),
+    so the zero is a level z and a rate r (Holt's linear trend, an alpha-beta tracker),
+    extrapolated through the engagement it cannot be measured in::
+
+        z <- z + r dt                                   every tick, up to zero_trend_horizon_s
+        z <- z + g (T_ec_hat - z),  g = 1 - exp(-dt / zero_time_constant_s)        released
+        r <- r + g_r g (T_ec_hat - z) / dt,  g_r = 1 - exp(-dt / zero_trend_time_constant_s)
+
+    i.e. s^2 + s/tau + 1/(tau tau_r) in continuous time: critically damped at tau_r = 4 tau.
     """
 
-    __slots__ = ("zero_nm", "direction", "_gain", "_max_nm", "_settle_ticks", "_released_ticks")
+    __slots__ = ("zero_nm", "rate_nm_s", "direction", "_dt_s", "_gain", "_rate_gain", "_max_nm",
+                 "_settle_ticks", "_released_ticks", "_horizon_ticks", "_unmeasured_ticks")
 
     def __init__(self, params: TptmParams, dt_s: float) -> None:
-        tau = params.zero_time_constant_s
-        self._gain = 1.0 - math.exp(-dt_s / tau) if tau > 0.0 else 0.0
+        self._dt_s = dt_s
+        self._gain = _smoothing_gain(params.zero_time_constant_s, dt_s)
+        self._rate_gain = _smoothing_gain(params.zero_trend_time_constant_s, dt_s) if self._gain else 0.0
         self._max_nm = params.zero_max_nm
         self._settle_ticks = ticks_covering(params.zero_settle_s, dt_s)
+        self._horizon_ticks = ticks_covering(params.zero_trend_horizon_s, dt_s)
         self._released_ticks = 0
+        self._unmeasured_ticks = 0
         self.zero_nm = 0.0
+        self.rate_nm_s = 0.0
         self.direction = 0              # slip direction the zero was measured in (0: none yet)
 
     def step(self, released: bool, torque_nm: float, direction: int) -> None:
         """One tick: ``released`` on an open request, ``torque_nm`` T_ec_hat signed by ``direction``
         (the slip direction)."""
-        if not released:
-            self._released_ticks = 0
-            return
-        self._released_ticks += 1
+        self._released_ticks = self._released_ticks + 1 if released else 0
         if self._released_ticks <= self._settle_ticks:
+            # not measurable this tick: extrapolate
+            self._unmeasured_ticks += 1
+            if self._unmeasured_ticks <= self._horizon_ticks:
+                self.zero_nm = clip(self.zero_nm + self.rate_nm_s * self._dt_s, -self._max_nm, self._max_nm)
             return
         if direction != self.direction:
             self.direction = direction
-            self.zero_nm = 0.0
-        self.zero_nm = clip(self.zero_nm + self._gain * (torque_nm - self.zero_nm), -self._max_nm, self._max_nm)
+            self.zero_nm = self.rate_nm_s = 0.0
+        self._unmeasured_ticks = 0
+        predicted_nm = self.zero_nm + self.rate_nm_s * self._dt_s
+        innovation_nm = self._gain * (torque_nm - predicted_nm)
+        self.zero_nm = clip(predicted_nm + innovation_nm, -self._max_nm, self._max_nm)
+        self.rate_nm_s += self._rate_gain * innovation_nm / self._dt_s
 
     def correct(self, torque_nm: float, direction: int) -> float:
         """The pressure-made part of a sample signed by ``direction``."""
         return torque_nm - self.zero_nm if direction == self.direction else torque_nm
+
+
+def _smoothing_gain(time_constant_s: float, dt_s: float) -> float:
+    """Per-tick gain of an exponential average with this time constant (0: none)."""
+    return 1.0 - math.exp(-dt_s / time_constant_s) if time_constant_s > 0.0 else 0.0
 
 
 class TptmAdaptation:
