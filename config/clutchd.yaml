@@ -287,6 +287,7 @@ control:
     touch_point_per_k_bar: -0.01
     oil_temp_min_degc: -40.0
     oil_temp_max_degc: 160.0
+    drag_nm_s_rad: 0.005
     zero_time_constant_s: 1.0
     zero_max_nm: 5.0
     zero_settle_s: 1.0

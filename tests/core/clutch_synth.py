@@ -21,7 +21,7 @@ import random
 from collections import deque
 from dataclasses import dataclass
 
-from clutchd.core.controller import Controller
+from clutchd.core.controller import Controller, ControllerParams
 from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
 from clutchd.core.packtemp import PackThermalParams
 from clutchd.core.slip import SlipDetector, SlipParams
@@ -54,8 +54,10 @@ class EngineClutchRig:
     """Engine at idle slipping against a motor at constant speed, clutch from the true map."""
 
     def __init__(self, delay_s: float = 0.02, lag_s: float = 0.06, substeps: int = 10,
-                 w_m_rad_s: float = 0.0, kp: float = 3.0, ki: float = 40.0, play_bar: float = 0.0) -> None:
+                 w_m_rad_s: float = 0.0, kp: float = 3.0, ki: float = 40.0, play_bar: float = 0.0,
+                 drag_nm_s_rad: float = 0.0) -> None:
         self.h = DT_S / substeps
+        self.drag_nm_s_rad = drag_nm_s_rad
         self.half_play = 0.5 * play_bar
         self.valve = 0.0
         self.substeps = substeps
@@ -83,7 +85,7 @@ class EngineClutchRig:
             self.valve = min(max(self.valve, delayed - self.half_play), delayed + self.half_play)
             self.p_act = self.valve + (self.p_act - self.valve) * self.lag_decay
             sign = 1.0 if self.w_e >= self.w_m else -1.0
-            self.t_c = alpha * true_shape_nm(self.p_act - beta) * sign
+            self.t_c = alpha * true_shape_nm(self.p_act - beta) * sign + self.drag_nm_s_rad * (self.w_e - self.w_m)
             err = IDLE_RAD_S - self.w_e
             self.integral_nm += self.ki * err * h
             self.t_e = self.kp * err + self.integral_nm
@@ -181,6 +183,12 @@ def run_engagements(pipeline: Pipeline, truths: list[tuple[float, float]], profi
         results.append(EngagementResult((ad.independent.alpha, ad.independent.beta), (ad.rls.alpha, ad.rls.beta),
                                         (alpha, beta), (worst_a, worst_b), (ad.rls.p11, ad.rls.p12, ad.rls.p22)))
     return results
+
+
+def rig_params(**tptm) -> ControllerParams:
+    """The controller's parameters for the rig (``tptm``: TptmParams fields): its clutch
+    neither heats nor drags (unless the rig is built with a drag)."""
+    return ControllerParams(pack_thermal=RIG_THERMAL, tptm=TptmParams(**{"drag_nm_s_rad": 0.0, **tptm}))
 
 
 def request_profile(peak_nm: float, ramp_s: float, hold_s: float) -> list[tuple[int, float]]:

@@ -3,13 +3,12 @@
 import math
 
 import pytest
-from clutch_synth import (DT_S, IDLE_RAD_S, RIG_THERMAL, EngineClutchRig, request_profile, run_controller,
-                          true_shape_nm)
+from clutch_synth import (DT_S, IDLE_RAD_S, EngineClutchRig, request_profile, rig_params,
+                          run_controller, true_shape_nm)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from clutchd.core.controller import Controller, ControllerParams
-from clutchd.core.tptm import TptmParams
 from clutchd.core.types import (CTRL_FALLBACK, CTRL_LOCKED, CTRL_OPEN, CTRL_TORQUE, INPUT_SIGNAL_NAMES,
                                 MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, OUTPUT_SIGNAL_NAMES, TickInputs)
 
@@ -26,7 +25,7 @@ def engaged_inputs(torque_req: float = 40.0) -> TickInputs:
 @pytest.mark.parametrize("method", ["independent", "rls"])
 def test_closed_loop_torque_tracking_improves_to_within_2_percent(method):
     """Clutch 20 % stronger, touch point 0.2 bar earlier than nominal: the feedforward learns it."""
-    controller = Controller(ControllerParams(pack_thermal=RIG_THERMAL, tptm=TptmParams(method=method)), DT_S)
+    controller = Controller(rig_params(method=method), DT_S)
     truth = (1.2, -0.2)
     # with the nominal maps this clutch would give 29 % too much torque
     p_nominal = controller.feedforward.fn.inverse(60.0)
@@ -49,8 +48,7 @@ def test_the_engine_torque_offset_is_the_maps_zero_not_its_shift(method, offset_
     requests = request_profile(30.0, 0.8, 1.0) + [(MODE_REQ_OPEN, 0.0)] * 250
     achieved = {}
     for tau_s in (1.0, 0.0):
-        tptm = TptmParams(method=method, zero_time_constant_s=tau_s)
-        controller = Controller(ControllerParams(pack_thermal=RIG_THERMAL, tptm=tptm), DT_S)
+        controller = Controller(rig_params(method=method, zero_time_constant_s=tau_s), DT_S)
         records = run_controller(controller, truth, requests, 12, seed=4, torque_noise_nm=2.0,
                                  torque_offset_nm=offset_nm)
         achieved[tau_s] = records[-1].achieved_nm / records[-1].requested_nm - 1.0
@@ -63,6 +61,28 @@ def test_the_engine_torque_offset_is_the_maps_zero_not_its_shift(method, offset_
 
 
 @pytest.mark.parametrize("method", ["independent", "rls"])
+def test_the_packs_drag_is_neither_learned_nor_added_to_the_request(method):
+    """A pack dragging 0.03 Nm s/rad transmits 2.5 Nm at idle slip without pressure. Taken off
+    the samples and off the request, the hold gets its 30 Nm; without the drag model (0) the
+    map still comes out right (the zero takes the drag in), but every hold carries the drag on
+    top of its request."""
+    truth = (1.1, 0.1)
+    drag_nm_s_rad = 0.03
+    requests = request_profile(30.0, 0.8, 1.0) + [(MODE_REQ_OPEN, 0.0)] * 250
+    achieved = {}
+    for modelled in (drag_nm_s_rad, 0.0):
+        controller = Controller(rig_params(method=method, drag_nm_s_rad=modelled), DT_S)
+        rig = EngineClutchRig(drag_nm_s_rad=drag_nm_s_rad)
+        records = run_controller(controller, truth, requests, 12, seed=4, torque_noise_nm=2.0, rig=rig)
+        achieved[modelled] = records[-1].achieved_nm - records[-1].requested_nm
+        alpha, beta = controller.adaptation.alpha, controller.adaptation.beta
+        assert abs(alpha / truth[0] - 1.0) <= 0.03 and abs(beta - truth[1]) <= 0.03, (modelled, alpha, beta)
+    drag_nm = drag_nm_s_rad * IDLE_RAD_S
+    assert abs(achieved[drag_nm_s_rad]) <= 0.02 * 30.0, achieved
+    assert achieved[0.0] == pytest.approx(drag_nm, abs=0.02 * 30.0), achieved
+
+
+@pytest.mark.parametrize("method", ["independent", "rls"])
 def test_nothing_is_learned_while_the_commands_do_not_reach_the_bus(method):
     """Commands lost on the way (sends failing, another node on clutchd's IDs): the clutch acts
     on something else than clutchd's p_t (here 70 % of it), so its torque contradicts the map
@@ -70,7 +90,7 @@ def test_nothing_is_learned_while_the_commands_do_not_reach_the_bus(method):
     delivered (a chain that really lost 30 %) are learned from."""
     moved = {}
     for delivered in (False, True):
-        controller = Controller(ControllerParams(pack_thermal=RIG_THERMAL, tptm=TptmParams(method=method)), DT_S)
+        controller = Controller(rig_params(method=method), DT_S)
         truth = (1.0, 0.0)
         run_controller(controller, truth, request_profile(40.0, 0.8, 0.4), 3, seed=2)
         before = (controller.adaptation.alpha, controller.adaptation.beta)
@@ -88,7 +108,7 @@ def test_an_engagement_resumed_after_a_dead_bus_teaches_nothing(method):
     opens on its timeout, the observer restarts, and when the bus returns the clutch grabs again
     out of a transient the map does not describe. Only an engagement entered from a released
     clutch with valid data since is learned from: nothing more in this one, the next one again."""
-    controller = Controller(ControllerParams(pack_thermal=RIG_THERMAL, tptm=TptmParams(method=method)), DT_S)
+    controller = Controller(rig_params(method=method), DT_S)
     requests = request_profile(40.0, 0.8, 2.0)             # ramp ticks 0-79, hold 80-279
     dead = range(100, 130)
     truth = (1.1, -0.1)
@@ -150,7 +170,7 @@ def test_modes_follow_the_request():
 
 
 def test_invalid_measurements_freeze_estimation_but_not_the_feedforward():
-    controller = Controller(PARAMS, DT_S)
+    controller = Controller(rig_params(), DT_S)
     rig = EngineClutchRig()
     run_controller(controller, (1.2, -0.2), request_profile(60.0, 0.8, 0.4), 3, seed=1, rig=rig)
     frozen = controller.learned_state()
@@ -190,7 +210,7 @@ TICKS = st.lists(st.tuples(TICK, st.booleans(), st.booleans()), min_size=1, max_
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(TICKS, st.sampled_from(["independent", "rls"]))
 def test_no_nan_or_inf_leaves_step_and_learned_values_stay_in_bounds(ticks, method):
-    params = ControllerParams(pack_thermal=RIG_THERMAL, tptm=TptmParams(method=method))
+    params = rig_params(method=method)
     controller = Controller(params, DT_S)
     # start mid-engagement so every path (detection, both adapters) is live when garbage arrives
     run_controller(controller, (1.1, -0.1), request_profile(50.0, 0.6, 0.2)[:70], 1, seed=0)

@@ -49,6 +49,16 @@ def test_slip_mode_reaches_the_inverse_and_reports_torque_control():
     assert run(ff, 1, torque=-63.0 * 1.2, alpha=1.2, beta=-0.2)[-1] == pytest.approx(2.8, abs=1e-9)
 
 
+def test_the_pressure_makes_the_request_less_the_drag_and_never_less_than_nothing():
+    ff = Feedforward(FeedforwardParams(), FallbackParams(), F_N, DT)
+    for _ in range(100):
+        p_t = ff.step(True, MODE_REQ_SLIP, -40.0, 1.2, -0.2, 1.0, 0.0, 3.0)
+    assert 1.2 * F_N.value(p_t + 0.2) == pytest.approx(37.0, abs=0.1)
+    for _ in range(100):
+        p_t = ff.step(True, MODE_REQ_SLIP, 2.0, 1.2, -0.2, 1.0, 0.0, 3.0)
+    assert p_t == pytest.approx(pressure_for_torque(F_N, 0.0, 1.2, -0.2))
+
+
 def test_target_pressure_is_clamped():
     params = FeedforwardParams(p_min_bar=0.5, p_max_bar=6.0, p_lock_bar=6.0)
     ff = Feedforward(params, FallbackParams(pressure_bar=0.5), F_N, DT)

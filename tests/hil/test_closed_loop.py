@@ -59,9 +59,10 @@ def test_idle_slip_tracking_converged(idle_long):
 # until it is taken off this list.
 NOT_MET = {
     ("tracking", "rls"): (
-        "RLS tracks within 0.57 Nm over engagements 1-3 already (it learns the unit's deviation inside "
-        "the first ramp; the paper's converged figure is 3.745 Nm), so 30-32 (0.52 Nm, set by the EMS's "
-        "+-2 % relative map error) are 8 % better, not 60 %; see issue 5"),
+        "RLS tracks within 0.63 Nm over engagements 1-3 already (it learns the unit's deviation inside "
+        "the first ramp; the paper's converged figure is 3.745 Nm), and 30-32 (0.88 Nm) are set by the "
+        "EMS's +-2 % relative map error, which no idle signal observes (0.37 Nm with an exact engine "
+        "torque): not 60 % better; see issue 5"),
 }
 
 

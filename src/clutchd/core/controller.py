@@ -6,8 +6,10 @@
     4. observer    T_ec_hat from T_e and w_e (W8-W13, observer.py)
     5. detection   slip-engagement conditions and events (W14-W16, slip.py)
     6. adaptation  actuator/observer-aligned TPTM adapters (W17-W36, tptm.py), on samples
-                   less the map's zero (tptm.OpenClutchZero, learned while released)
-    7. feedforward p_t and c_t from the torque request (W37-W39 corrected, feedforward.py)
+                   less the pack's drag and the map's zero (tptm.OpenClutchZero, learned
+                   while released)
+    7. feedforward p_t and c_t from the torque request less the drag (W37-W39 corrected,
+                   feedforward.py)
     8. outputs     fill the one ``TickOutputs``
 
 Invalid measurements freeze estimation and adaptation (observer, detector and
@@ -78,7 +80,7 @@ class Controller:
     __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "zero", "pack", "adaptation", "feedforward",
                  "out", "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
                  "_p_applied_max", "_oil_min", "_oil_max", "_holdoff_ticks", "_since_delivered", "_from_release",
-                 "_applied_seen")
+                 "_applied_seen", "_drag_nm_s_rad", "_drag_nm")
 
     def __init__(self, params: ControllerParams, dt_s: float, learned: LearnedState | None = None) -> None:
         require(dt_s > 0.0, f"dt_s must be > 0, got {dt_s}")
@@ -104,6 +106,8 @@ class Controller:
         self._torque_req_max = params.feedforward.torque_abs_max_nm
         self._p_applied_max = params.gate.p_max_bar
         self._oil_min, self._oil_max = params.tptm.oil_temp_min_degc, params.tptm.oil_temp_max_degc
+        self._drag_nm_s_rad = params.tptm.drag_nm_s_rad
+        self._drag_nm = 0.0              # the pack's drag at the last valid slip
         self._holdoff_ticks = ticks_covering(params.tptm.command_holdoff_s, dt_s)
         self._since_delivered = 0        # ticks with clutchd's command on the bus, up to the hold-off
         self._from_release = False       # a released clutch since the last fault (module doc)
@@ -174,12 +178,14 @@ class Controller:
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
                 adaptation.end_engagement()
-            # the map's zero: T_ec_hat with the clutch released on an open request
-            self.zero.step(detector.released and mode_req == MODE_REQ_OPEN and request_ok, detector.torque_nm,
-                           detector.slip_direction)
-            torque = self.zero.correct(detector.torque_nm, detector.direction)
-            # the pack's heat: the pressure-made torque times the slip
-            factor = self.pack.step(torque * abs(slip_rad_s) if detector.engaged else 0.0, oil_temp)
+            # the pack's drag (oil shear, in the slip direction) is not the map's torque
+            drag_nm = self._drag_nm = self._drag_nm_s_rad * abs(slip_rad_s)
+            # the map's zero: T_ec_hat less the drag with the clutch released on an open request
+            self.zero.step(detector.released and mode_req == MODE_REQ_OPEN and request_ok,
+                           detector.torque_nm - drag_nm, detector.slip_direction)
+            torque = self.zero.correct(detector.torque_nm - drag_nm, detector.direction)
+            # the pack's heat: the torque it transmits times the slip
+            factor = self.pack.step(((torque if detector.engaged else 0.0) + drag_nm) * abs(slip_rad_s), oil_temp)
             adaptation.step(p_applied, torque, data_ok and self._from_release, oil_temp, factor)
         else:
             self._from_release = False
@@ -188,7 +194,7 @@ class Controller:
 
         # 7. feedforward (W37-W39 corrected), rate-limited; fallback on an invalid request
         self.feedforward.step(request_ok, mode_req, torque_req, adaptation.alpha, adaptation.beta,
-                              adaptation.touch_point_bar(), adaptation.actuator.half_play_bar)
+                              adaptation.touch_point_bar(), adaptation.actuator.half_play_bar, self._drag_nm)
 
         # 8. outputs
         self._write_outputs(frozen=not measurements_ok)

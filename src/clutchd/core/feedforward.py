@@ -118,13 +118,14 @@ class Feedforward:
         return hn.inverse(p_bar)
 
     def step(self, request_ok: bool, mode_req: float, torque_req_nm: float, alpha: float, beta_bar: float,
-             touch_point_bar: float, play_half_bar: float = 0.0) -> float:
+             touch_point_bar: float, play_half_bar: float = 0.0, drag_nm: float = 0.0) -> float:
         """One tick; returns p_t (also ``p_bar``), sets ``current_ma`` and ``ctrl_mode``.
 
         ``request_ok`` False: ramp to the fallback pressure (CTRL_FALLBACK). Else
         ``mode_req`` must be one of MODE_REQ_* and, for slip, ``torque_req_nm``
         finite (the controller checks both). ``play_half_bar``: h/2 of the valve's
-        play now (module docstring).
+        play now (module docstring); ``drag_nm``: the pack's drag torque now, which
+        the clutch transmits without pressure (tptm.TptmParams.drag_nm_s_rad).
         """
         p = self.params
         if not request_ok:
@@ -139,7 +140,10 @@ class Feedforward:
                 target = p.p_lock_bar
             else:
                 mode = CTRL_TORQUE
-                target = pressure_for_torque(self.fn, abs(torque_req_nm), alpha, beta_bar)
+                # the pressure makes what the drag does not
+                pressure_made_nm = abs(torque_req_nm) - drag_nm
+                target = pressure_for_torque(self.fn, pressure_made_nm if pressure_made_nm > 0.0 else 0.0,
+                                             alpha, beta_bar)
                 if p.play_compensation:
                     # the valve wanted at target - h/2; cross the play to bring it down
                     wanted = target - play_half_bar - self._valve_bar

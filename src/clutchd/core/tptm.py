@@ -48,6 +48,11 @@ each measured on the virtual vehicle's 60-engagement idle run (issue 5; worst
     subtracted, extrapolated through the engagement by its rate of change (the
     EMS's offset drift inside an engagement: independent alpha 3.04 % held,
     2.46 % extrapolated; RLS 2.31 / 2.09 %).
+  * The pack's drag (``drag_nm_s_rad``): a wet pack transmits b_drag |w_e - w_m|
+    by oil shear at any pressure, part of T_ec_hat and of the torque the hybrid
+    controller asked for, but not of the map. Taken off the samples and off the
+    request, every hold gets its request instead of the request plus the drag
+    (+0.42 Nm at idle slip).
   * Temperature (``touch_point_per_k_bar``, packtemp.py): the touch point drifts
     with the oil temperature (-0.01 bar per engagement as the oil warms over a
     burst, +0.06 bar after a rest that cooled it) and the pack's friction rises
@@ -287,6 +292,10 @@ class TptmParams:
                                          "the papers' model")
     oil_temp_min_degc: float = param(-40.0, -100.0, 300.0, "degC", "an oil temperature below this is not believed")
     oil_temp_max_degc: float = param(160.0, -100.0, 300.0, "degC", "an oil temperature above this is not believed")
+    drag_nm_s_rad: float = param(0.005, 0.0, 1.0, "Nm s/rad",
+                                 "the pack's viscous drag b_drag (oil shear, in the slip direction, with or "
+                                 "without pressure): not the map's torque, so taken off T_ec_hat before the "
+                                 "zero and the adapters, and off the request before W37; 0: the papers' model")
     zero_time_constant_s: float = param(1.0, 0.0, 600.0, "s",
                                         "time constant of the map's zero, T_ec_hat with the clutch released "
                                         "on an open request (OpenClutchZero); 0: no zero is subtracted")
@@ -602,13 +611,14 @@ class OpenClutchZero:
 
     f_n is 0 at and below lambda_n, so the adapters' samples must be the torque the
     pressure makes. With the clutch released on an open request (slipping, no
-    engagement) T_ec_hat is the pack's drag plus the engine ECU's torque offset
-    (W8: T_ec_hat is that torque minus inertia), and both change slowly: the zero is
-    tracked over the released ticks from ``zero_settle_s`` after the release on (the
-    idle control's transient after a release is not the zero), subtracted from every
-    sample of the next engagement in the same slip direction (the drag follows the
-    slip, the offset does not: another direction gets no zero). On the virtual
-    vehicle the EMS's +-1 Nm offset alone is +-3 % of a 30 Nm hold.
+    engagement) T_ec_hat less the pack's modelled drag (``drag_nm_s_rad``) is what
+    the drag model misses plus the engine ECU's torque offset (W8: T_ec_hat is that
+    torque minus inertia), and both change slowly: the zero is tracked over the
+    released ticks from ``zero_settle_s`` after the release on (the idle control's
+    transient after a release is not the zero), subtracted from every sample of the
+    next engagement in the same slip direction (the drag follows the slip, the
+    offset does not: another direction gets no zero). On the virtual vehicle the
+    EMS's +-1 Nm offset alone is +-3 % of a 30 Nm hold.
 
     The offset drifts (+-0.1 Nm/s on the virtual vehicle, 0.6 Nm over one engagement),
     so the zero is a level z and a rate r (Holt's linear trend, an alpha-beta tracker),
