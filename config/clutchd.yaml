@@ -242,6 +242,7 @@ control:
     hold_off_s: 0.2
   tptm:
     method: independent
+    learn: true
     pressure_bar:
     - 0.0
     - 1.0

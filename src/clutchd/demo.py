@@ -35,12 +35,14 @@ class Experiment:
     method: str = "independent"
     torque_factor: float = 1.0
     duration_s: float | None = None
+    learn: bool = True
 
 
 EXPERIMENTS = (
     Experiment("idle-slip 400 s", "idle-slip"),
     Experiment("idle-slip 1500 s, independent", "idle-slip-long"),
     Experiment("idle-slip 1500 s, RLS", "idle-slip-long", method="rls"),
+    Experiment("idle-slip 1500 s, nothing learned", "idle-slip-long", learn=False),
     Experiment("drive, c = 0.7", "drive", torque_factor=0.7),
     Experiment("drive, c = 1.5", "drive", torque_factor=1.5),
 )
@@ -66,7 +68,8 @@ def run_experiment(exp: Experiment, config_path: str | None, out_dir: str) -> di
     from clutchd.sim.scenario import load_scenario, scenario_with
 
     cfg = config_mod.load(config_path)
-    cfg = replace(cfg, control=replace(cfg.control, tptm=replace(cfg.control.tptm, method=exp.method)))
+    cfg = replace(cfg, control=replace(cfg.control, tptm=replace(cfg.control.tptm, method=exp.method,
+                                                                 learn=exp.learn)))
     sc = load_scenario(exp.scenario)
     changes = {"engine_ecu.torque_factor": exp.torque_factor}
     if exp.duration_s is not None:
@@ -143,9 +146,11 @@ def table(figs: list[dict]) -> str:
     by = {f["name"]: f for f in figs}
     g = lambda name, key: by.get(name, {}).get(key)  # noqa: E731
     ind, rls = "idle-slip 1500 s, independent", "idle-slip 1500 s, RLS"
+    unlearned = _fmt(g("idle-slip 1500 s, nothing learned", "track_start"))
     rows = [
         ("clutch torque estimate RMS error, Nm (idle-slip 400 s)", PAPER["estimate_rms"],
          _fmt(g("idle-slip 400 s", "estimate_rms")), _fmt(g(rls, "estimate_rms"))),
+        ("tracking RMS, engagements 1-3, nothing learned (nominal map), Nm", "-", unlearned, unlearned),
         ("tracking RMS, engagements 1-3, Nm (Table I)", PAPER["track_start"],
          _fmt(g(ind, "track_start")), _fmt(g(rls, "track_start"))),
         ("tracking RMS, engagements 30-32, Nm (Table I)", PAPER["track_converged"],

@@ -83,6 +83,23 @@ def test_the_packs_drag_is_neither_learned_nor_added_to_the_request(method):
 
 
 @pytest.mark.parametrize("method", ["independent", "rls"])
+def test_learning_switched_off_keeps_the_map_as_loaded(method):
+    """learn false: 3 engagements against a clutch 20 % stronger and 0.2 bar shifted leave alpha
+    and beta nominal (the same engagements learned move them), and the hold misses by the map's
+    error."""
+    truth = (1.2, -0.2)
+    for learn in (False, True):
+        controller = Controller(rig_params(method=method, learn=learn), DT_S)
+        records = run_controller(controller, truth, request_profile(40.0, 0.8, 0.4), 3, seed=2)
+        moved = (controller.adaptation.alpha - 1.0, controller.adaptation.beta)
+        if learn:
+            assert abs(moved[0]) > 0.05 or abs(moved[1]) > 0.1
+        else:
+            assert moved == (0.0, 0.0) and not controller.out.adapt_active
+            assert records[-1].achieved_nm > 1.25 * 40.0
+
+
+@pytest.mark.parametrize("method", ["independent", "rls"])
 def test_nothing_is_learned_while_the_commands_do_not_reach_the_bus(method):
     """Commands lost on the way (sends failing, another node on clutchd's IDs): the clutch acts
     on something else than clutchd's p_t (here 70 % of it), so its torque contradicts the map

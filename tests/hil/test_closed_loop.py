@@ -80,6 +80,27 @@ def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long, request):
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
 
 
+@pytest.fixture(scope="module")
+def idle_long_unlearned():
+    """The same run with nothing learned: the nominal map throughout (TptmParams.learn false)."""
+    cfg = _cfg()
+    cfg = replace(cfg, control=replace(cfg.control, tptm=replace(cfg.control.tptm, learn=False)))
+    return metrics.align(hil.closed_loop(load_scenario("idle-slip-long"), cfg))
+
+
+def test_idle_slip_learning_tracks_60_percent_better_than_the_nominal_map(idle_long, idle_long_unlearned):
+    """Engagements 30-32 learned against the same engagements 1-3 with the nominal starting
+    values kept: what the learning buys, whatever the adapter's speed. The nominal map never
+    gets within the converged goal on this clutch."""
+    method, _, a = idle_long
+    unlearned = metrics.tracking_rms_nm(idle_long_unlearned, range(1, 4))
+    converged = metrics.tracking_rms_nm(a, range(30, 33))
+    print(f"\n[{method}] tracking RMS: engagements 1-3 with nothing learned {unlearned:.2f} Nm, "
+          f"30-32 learned {converged:.2f} Nm (paper 10.2108 / 3.745)")
+    assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * unlearned
+    assert metrics.tracking_rms_nm(idle_long_unlearned, range(30, 33)) > TRACK_CONVERGED_MAX_NM
+
+
 def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long, request):
     method, _, a = idle_long
     _not_met(request, "learned", method)

@@ -257,6 +257,8 @@ class TptmParams:
     """Nominal TPTM f_n, bounds of alpha/beta, actuator alignment model, both adapters."""
 
     method: Literal["independent", "rls"] = param("independent", doc="the adapter the feedforward uses")
+    learn: bool = param(True, doc="adapt alpha and beta; false: they stay as loaded (the nominal map without "
+                                  "a state file), e.g. to calibrate or to measure the map without learning")
     pressure_bar: tuple[float, ...] = table((0.0, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0),
                                             "bar", "f_n x axis: target piston pressure")
     torque_nm: tuple[float, ...] = table((0.0, 0.0, 4.0, 10.0, 26.0, 44.0, 63.0, 102.0, 142.0, 182.0, 262.0, 342.0),
@@ -679,8 +681,8 @@ def _smoothing_gain(time_constant_s: float, dt_s: float) -> float:
 class TptmAdaptation:
     """Both adapters on one actuator model; ``alpha``/``beta`` are those of the selected method."""
 
-    __slots__ = ("fn", "actuator", "independent", "rls", "use_rls", "friction_factor", "alpha", "beta", "active",
-                 "oil_temp_degc", "_beta_per_k", "_temp_ref_degc",
+    __slots__ = ("fn", "actuator", "independent", "rls", "use_rls", "_learn", "friction_factor", "alpha", "beta",
+                 "active", "oil_temp_degc", "_beta_per_k", "_temp_ref_degc",
                  "implausible", "_reverse_max_nm", "_capacity_gain", "_capacity_shift_bar", "_capacity_margin_nm")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
@@ -693,6 +695,7 @@ class TptmAdaptation:
                                               n_delta, m_lambda)
         self.rls = RlsAdapter(params, fn, coeffs, dt_s, rls_x, rls_p)
         self.use_rls = params.method == "rls"
+        self._learn = params.learn
         self.friction_factor = 1.0
         self._beta_per_k = params.touch_point_per_k_bar
         self._temp_ref_degc = params.temp_ref_degc
@@ -729,6 +732,7 @@ class TptmAdaptation:
             self.oil_temp_degc = oil_temp_degc
             self.independent.shift_beta(d_beta)
             self.rls.shift_beta(d_beta)
+        data_ok = data_ok and self._learn
         if data_ok and not (-self._reverse_max_nm <= torque_nm <= self._capacity_gain * self.fn.value(
                 p_a - self._capacity_shift_bar) + self._capacity_margin_nm):
             self.implausible += 1
