@@ -206,3 +206,17 @@ def test_the_maps_zero_follows_a_drifting_offset_through_an_engagement(direction
         zero.step(k * dt_s < 15.0, 1.0 + rate_nm_s * k * dt_s, 1)
     # held (2.5 Nm), followed to the end (7 Nm, clipped at 5) or stopped at the horizon (3.5 Nm)
     assert zero.zero_nm == pytest.approx(1.0 + rate_nm_s * (15.0 + TPTM.zero_trend_horizon_s), abs=0.1)
+
+
+def test_the_maps_zero_does_not_wind_up_on_its_bound():
+    """An engine ECU reading 50 Nm too much for 10 minutes with the clutch released (a broken
+    map): the zero sits on its bound, and once the reading is 1 Nm again the zero is back
+    within 0.05 Nm of it after 20 s (wound up, its rate would pin it to the bound for hours)."""
+    dt_s = 0.01
+    zero = OpenClutchZero(TPTM, dt_s)
+    for _ in range(round(600.0 / dt_s)):
+        zero.step(True, 50.0, 1)
+    assert zero.zero_nm == TPTM.zero_max_nm
+    for _ in range(round(20.0 / dt_s)):
+        zero.step(True, 1.0, 1)
+    assert zero.zero_nm == pytest.approx(1.0, abs=0.05)

@@ -665,8 +665,14 @@ class OpenClutchZero:
         self._unmeasured_ticks = 0
         predicted_nm = self.zero_nm + self.rate_nm_s * self._dt_s
         innovation_nm = self._gain * (torque_nm - predicted_nm)
-        self.zero_nm = clip(predicted_nm + innovation_nm, -self._max_nm, self._max_nm)
-        self.rate_nm_s += self._rate_gain * innovation_nm / self._dt_s
+        zero_nm = predicted_nm + innovation_nm
+        if -self._max_nm <= zero_nm <= self._max_nm:
+            self.zero_nm = zero_nm
+            self.rate_nm_s += self._rate_gain * innovation_nm / self._dt_s
+        else:
+            # held on its bound: no rate (else it winds up for as long as the reading stays out)
+            self.zero_nm = clip(zero_nm, -self._max_nm, self._max_nm)
+            self.rate_nm_s = 0.0
 
     def correct(self, torque_nm: float, direction: int) -> float:
         """The pressure-made part of a sample signed by ``direction``."""
