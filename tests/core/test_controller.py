@@ -3,12 +3,13 @@
 import math
 
 import pytest
-from clutch_synth import (DT_S, IDLE_RAD_S, EngineClutchRig, request_profile, rig_params,
-                          run_controller, true_shape_nm)
+from clutch_synth import (DT_S, IDLE_RAD_S, EngineClutchRig, request_profile, rig_params, run_controller,
+                          true_shape_nm)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from clutchd.core.controller import Controller, ControllerParams
+from clutchd.core.tptm import TptmParams
 from clutchd.core.types import (CTRL_FALLBACK, CTRL_LOCKED, CTRL_OPEN, CTRL_TORQUE, INPUT_SIGNAL_NAMES,
                                 MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, OUTPUT_SIGNAL_NAMES, TickInputs)
 
@@ -83,6 +84,42 @@ def test_the_packs_drag_is_neither_learned_nor_added_to_the_request(method):
 
 
 @pytest.mark.parametrize("method", ["independent", "rls"])
+def test_the_drag_follows_the_slip_when_the_motor_runs_faster(method):
+    """Motor at twice the idle speed: the slip, the torque and the drag are negative, and the hold
+    still gets its request (in magnitude) with the drag modelled."""
+    drag_nm_s_rad = 0.03
+    requests = request_profile(30.0, 0.8, 1.0) + [(MODE_REQ_OPEN, 0.0)] * 250
+    controller = Controller(rig_params(method=method, drag_nm_s_rad=drag_nm_s_rad), DT_S)
+    rig = EngineClutchRig(drag_nm_s_rad=drag_nm_s_rad, w_m_rad_s=2.0 * IDLE_RAD_S)
+    records = run_controller(controller, (1.1, 0.1), requests, 12, seed=4, torque_noise_nm=2.0, rig=rig)
+    assert records[-1].achieved_nm < 0.0
+    assert abs(-records[-1].achieved_nm / records[-1].requested_nm - 1.0) <= 0.02, records[-1]
+    assert abs(controller.zero.zero_nm) <= 0.2
+
+
+@pytest.mark.parametrize("method", ["independent", "rls"])
+@pytest.mark.parametrize("drag_nm_s_rad", [0.0, TptmParams().drag_nm_s_rad])
+@pytest.mark.parametrize("speed", ["eng_speed_rad_s", "mot_speed_rad_s"])
+def test_an_infinite_speed_marked_valid_does_not_end_the_learning(method, drag_nm_s_rad, speed):
+    """One tick of an infinite speed with the measurements marked valid (a shell's validity
+    check gone wrong): the drag, the zero and the pack stay finite, and the next engagements
+    are learned from as before."""
+    controller = Controller(rig_params(method=method, drag_nm_s_rad=drag_nm_s_rad), DT_S)
+    # released long enough that the zero is measured when the bad tick comes
+    run_controller(controller, (1.1, -0.1), request_profile(40.0, 0.8, 0.4) + [(MODE_REQ_OPEN, 0.0)] * 200, 1,
+                   seed=1)
+    inp = TickInputs()
+    inp.measurements_valid = inp.request_valid = True
+    inp.clutch_mode_req, inp.eng_speed_rad_s, inp.eng_torque_nom_nm = MODE_REQ_OPEN, IDLE_RAD_S, 0.0
+    setattr(inp, speed, math.inf)
+    for name in OUTPUT_SIGNAL_NAMES:
+        assert math.isfinite(getattr(controller.step(inp), name)), name
+    records = run_controller(controller, (1.1, -0.1), request_profile(40.0, 0.8, 0.4), 5, seed=2)
+    assert math.isfinite(controller.zero.zero_nm) and math.isfinite(controller.pack.factor)
+    assert all(record.learned_ticks for record in records)
+
+
+@pytest.mark.parametrize("method", ["independent", "rls"])
 def test_learning_switched_off_keeps_the_map_as_loaded(method):
     """learn false: 3 engagements against a clutch 20 % stronger and 0.2 bar shifted leave alpha
     and beta nominal (the same engagements learned move them), and the hold misses by the map's
@@ -95,7 +132,7 @@ def test_learning_switched_off_keeps_the_map_as_loaded(method):
         if learn:
             assert abs(moved[0]) > 0.05 or abs(moved[1]) > 0.1
         else:
-            assert moved == (0.0, 0.0) and not controller.out.adapt_active
+            assert moved == (0.0, 0.0) and not any(record.learned_ticks for record in records)
             assert records[-1].achieved_nm > 1.25 * 40.0
 
 
@@ -225,9 +262,9 @@ TICKS = st.lists(st.tuples(TICK, st.booleans(), st.booleans()), min_size=1, max_
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(TICKS, st.sampled_from(["independent", "rls"]))
-def test_no_nan_or_inf_leaves_step_and_learned_values_stay_in_bounds(ticks, method):
-    params = rig_params(method=method)
+@given(TICKS, st.sampled_from(["independent", "rls"]), st.sampled_from([0.0, TptmParams().drag_nm_s_rad]))
+def test_no_nan_or_inf_leaves_step_and_learned_values_stay_in_bounds(ticks, method, drag_nm_s_rad):
+    params = rig_params(method=method, drag_nm_s_rad=drag_nm_s_rad)
     controller = Controller(params, DT_S)
     # start mid-engagement so every path (detection, both adapters) is live when garbage arrives
     run_controller(controller, (1.1, -0.1), request_profile(50.0, 0.6, 0.2)[:70], 1, seed=0)
@@ -242,3 +279,4 @@ def test_no_nan_or_inf_leaves_step_and_learned_values_stay_in_bounds(ticks, meth
             assert math.isfinite(value), (name, value)
         assert params.gate.p_min_bar <= out.target_pressure_bar <= params.gate.p_max_bar
     assert controller.learned_state().problem(params) is None
+    assert math.isfinite(controller.zero.zero_nm) and math.isfinite(controller.zero.rate_nm_s)

@@ -4,10 +4,10 @@
     2. validity    measurements valid? request valid and usable?
     3. net torque  torque constant l (N7-N22, netorque.py): T_e = l * T_e_nom
     4. observer    T_ec_hat from T_e and w_e (W8-W13, observer.py)
-    5. detection   slip-engagement conditions and events (W14-W16, slip.py)
-    6. adaptation  actuator/observer-aligned TPTM adapters (W17-W36, tptm.py), on samples
-                   less the pack's drag and the map's zero (tptm.OpenClutchZero, learned
-                   while released)
+    5. detection   slip-engagement conditions and events (W14-W16, slip.py) on T_ec_hat
+                   less the pack's drag
+    6. adaptation  actuator/observer-aligned TPTM adapters (W17-W36, tptm.py), on those
+                   samples less the map's zero (tptm.OpenClutchZero, learned while released)
     7. feedforward p_t and c_t from the torque request less the drag (W37-W39 corrected,
                    feedforward.py)
     8. outputs     fill the one ``TickOutputs``
@@ -173,19 +173,23 @@ class Controller:
             # 5. slip-engagement detection (W14-W16), torque signed by the slip direction
             detector = self.detector
             slip_rad_s = w_e - w_m
-            data_ok = detector.step(p_applied, slip_rad_s, t_ec_hat, observer.settled)
+            # the pack's drag b (w_e - w_m), oil shear at any pressure, is not the map's torque
+            # (nor an engagement's); a non-finite slip has none
+            drag_nm = self._drag_nm_s_rad * slip_rad_s
+            drag_nm = drag_nm if math.isfinite(drag_nm) else 0.0
+            self._drag_nm = abs(drag_nm)
+            data_ok = detector.step(p_applied, slip_rad_s, t_ec_hat - drag_nm, observer.settled)
             self._from_release = commanded and (self._from_release or detector.released)
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
                 adaptation.end_engagement()
-            # the pack's drag (oil shear, in the slip direction) is not the map's torque
-            drag_nm = self._drag_nm = self._drag_nm_s_rad * abs(slip_rad_s)
             # the map's zero: T_ec_hat less the drag with the clutch released on an open request
-            self.zero.step(detector.released and mode_req == MODE_REQ_OPEN and request_ok,
-                           detector.torque_nm - drag_nm, detector.slip_direction)
-            torque = self.zero.correct(detector.torque_nm - drag_nm, detector.direction)
+            self.zero.step(detector.released and mode_req == MODE_REQ_OPEN and request_ok, detector.torque_nm,
+                           detector.slip_direction)
+            torque = self.zero.correct(detector.torque_nm, detector.direction)
             # the pack's heat: the torque it transmits times the slip
-            factor = self.pack.step(((torque if detector.engaged else 0.0) + drag_nm) * abs(slip_rad_s), oil_temp)
+            factor = self.pack.step(((torque if detector.engaged else 0.0) + self._drag_nm) * abs(slip_rad_s),
+                                    oil_temp)
             adaptation.step(p_applied, torque, data_ok and self._from_release, oil_temp, factor)
         else:
             self._from_release = False

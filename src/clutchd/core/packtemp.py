@@ -69,7 +69,7 @@ class PackTemperature:
 
     def step(self, slip_power_w: float, oil_temp_degc: float) -> float:
         """One tick with ``slip_power_w`` put into the pack (a non-finite or negative power counts as 0)."""
-        power = slip_power_w if slip_power_w > 0.0 else 0.0     # NaN fails the comparison: 0
+        power = slip_power_w if 0.0 < slip_power_w < math.inf else 0.0     # NaN fails the comparisons: 0
         rise = self._decay * self.rise_k + self._gain * power
         self.rise_k = rise if rise < self._rise_max_k else self._rise_max_k
         if math.isfinite(oil_temp_degc):

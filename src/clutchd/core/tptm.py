@@ -50,9 +50,9 @@ each measured on the virtual vehicle's 60-engagement idle run (issue 5; worst
     2.46 % extrapolated; RLS 2.31 / 2.09 %).
   * The pack's drag (``drag_nm_s_rad``): a wet pack transmits b_drag |w_e - w_m|
     by oil shear at any pressure, part of T_ec_hat and of the torque the hybrid
-    controller asked for, but not of the map. Taken off the samples and off the
-    request, every hold gets its request instead of the request plus the drag
-    (+0.42 Nm at idle slip).
+    controller asked for, but not of the map. Taken off T_ec_hat before the
+    detection and the samples, and off the request, every hold gets its request
+    instead of the request plus the drag (+0.42 Nm at idle slip).
   * Temperature (``touch_point_per_k_bar``, packtemp.py): the touch point drifts
     with the oil temperature (-0.01 bar per engagement as the oil warms over a
     burst, +0.06 bar after a rest that cooled it) and the pack's friction rises
@@ -257,8 +257,9 @@ class TptmParams:
     """Nominal TPTM f_n, bounds of alpha/beta, actuator alignment model, both adapters."""
 
     method: Literal["independent", "rls"] = param("independent", doc="the adapter the feedforward uses")
-    learn: bool = param(True, doc="adapt alpha and beta; false: they stay as loaded (the nominal map without "
-                                  "a state file), e.g. to calibrate or to measure the map without learning")
+    learn: bool = param(True, doc="adapt alpha and beta; false: the learned values stay as loaded (the nominal "
+                                  "map without a state file; the models of oil temperature and pack heat still "
+                                  "move them), e.g. to calibrate or to measure the map without learning")
     pressure_bar: tuple[float, ...] = table((0.0, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0),
                                             "bar", "f_n x axis: target piston pressure")
     torque_nm: tuple[float, ...] = table((0.0, 0.0, 4.0, 10.0, 26.0, 44.0, 63.0, 102.0, 142.0, 182.0, 262.0, 342.0),
@@ -297,7 +298,8 @@ class TptmParams:
     drag_nm_s_rad: float = param(0.005, 0.0, 1.0, "Nm s/rad",
                                  "the pack's viscous drag b_drag (oil shear, in the slip direction, with or "
                                  "without pressure): not the map's torque, so taken off T_ec_hat before the "
-                                 "zero and the adapters, and off the request before W37; 0: the papers' model")
+                                 "detection, the zero and the adapters, and off the request before W37; 0: the "
+                                 "papers' model")
     zero_time_constant_s: float = param(1.0, 0.0, 600.0, "s",
                                         "time constant of the map's zero, T_ec_hat with the clutch released "
                                         "on an open request (OpenClutchZero); 0: no zero is subtracted")
@@ -308,7 +310,8 @@ class TptmParams:
                                               "zero_time_constant_s: critically damped); 0: the zero is "
                                               "held through an engagement")
     zero_trend_horizon_s: float = param(10.0, 0.0, 600.0, "s",
-                                        "the zero follows its rate at most this long after its last released tick")
+                                        "the zero follows its rate at most this long after its last measured "
+                                        "tick, then holds (its rate forgotten)")
     independent: IndependentParams = IndependentParams()
     rls: RlsParams = RlsParams()
 
@@ -626,7 +629,7 @@ class OpenClutchZero:
     so the zero is a level z and a rate r (Holt's linear trend, an alpha-beta tracker),
     extrapolated through the engagement it cannot be measured in::
 
-        z <- z + r dt                                   every tick, up to zero_trend_horizon_s
+        z <- z + r dt                  every tick, up to zero_trend_horizon_s (then r <- 0)
         z <- z + g (T_ec_hat - z),  g = 1 - exp(-dt / zero_time_constant_s)        released
         r <- r + g_r g (T_ec_hat - z) / dt,  g_r = 1 - exp(-dt / zero_trend_time_constant_s)
 
@@ -650,14 +653,17 @@ class OpenClutchZero:
         self.direction = 0              # slip direction the zero was measured in (0: none yet)
 
     def step(self, released: bool, torque_nm: float, direction: int) -> None:
-        """One tick: ``released`` on an open request, ``torque_nm`` T_ec_hat signed by ``direction``
-        (the slip direction)."""
-        self._released_ticks = self._released_ticks + 1 if released else 0
+        """One tick: ``released`` on an open request, ``torque_nm`` T_ec_hat less the drag, signed
+        by ``direction`` (the slip direction); a non-finite one is not a reading."""
+        measured = released and math.isfinite(torque_nm)
+        self._released_ticks = self._released_ticks + 1 if measured else 0
         if self._released_ticks <= self._settle_ticks:
-            # not measurable this tick: extrapolate
-            self._unmeasured_ticks += 1
-            if self._unmeasured_ticks <= self._horizon_ticks:
+            # not measurable this tick: extrapolate, up to the horizon; beyond it the rate is stale
+            if self._unmeasured_ticks < self._horizon_ticks:
+                self._unmeasured_ticks += 1
                 self.zero_nm = clip(self.zero_nm + self.rate_nm_s * self._dt_s, -self._max_nm, self._max_nm)
+            else:
+                self.rate_nm_s = 0.0
             return
         if direction != self.direction:
             self.direction = direction
