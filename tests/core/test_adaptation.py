@@ -204,8 +204,10 @@ def test_the_maps_zero_follows_a_drifting_offset_through_an_engagement(direction
     zero = OpenClutchZero(TPTM, dt_s)
     for k in range(round(60.0 / dt_s)):
         zero.step(k * dt_s < 15.0, 1.0 + rate_nm_s * k * dt_s, 1)
-    # held (2.5 Nm), followed to the end (7 Nm, clipped at 5) or stopped at the horizon (3.5 Nm)
+    # held (2.5 Nm), followed to the end (7 Nm, clipped at 5) or stopped at the horizon (3.5 Nm),
+    # its rate forgotten (the next release starts from a level, not from a stale trend)
     assert zero.zero_nm == pytest.approx(1.0 + rate_nm_s * (15.0 + TPTM.zero_trend_horizon_s), abs=0.1)
+    assert zero.rate_nm_s == 0.0
 
 
 def test_the_maps_zero_does_not_wind_up_on_its_bound():

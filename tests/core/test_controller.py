@@ -9,6 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from clutchd.core.controller import Controller, ControllerParams
+from clutchd.core.slip import SlipParams
 from clutchd.core.tptm import TptmParams
 from clutchd.core.types import (CTRL_FALLBACK, CTRL_LOCKED, CTRL_OPEN, CTRL_TORQUE, INPUT_SIGNAL_NAMES,
                                 MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, OUTPUT_SIGNAL_NAMES, TickInputs)
@@ -81,6 +82,22 @@ def test_the_packs_drag_is_neither_learned_nor_added_to_the_request(method):
     drag_nm = drag_nm_s_rad * IDLE_RAD_S
     assert abs(achieved[drag_nm_s_rad]) <= 0.02 * 30.0, achieved
     assert achieved[0.0] == pytest.approx(drag_nm, abs=0.02 * 30.0), achieved
+
+
+@pytest.mark.parametrize("method", ["independent", "rls"])
+def test_a_draggy_pack_released_is_not_an_engagement(method):
+    """0.08 Nm s/rad: 6.7 Nm of drag at idle slip, above the detector's c4 (5 Nm). Were the drag
+    detected as torque, the clutch would never read as released and nothing would be learned;
+    taken off before the detection, every engagement is learned from and the hold gets its
+    request."""
+    drag_nm_s_rad = 0.08
+    assert drag_nm_s_rad * IDLE_RAD_S > SlipParams().c4_nm
+    requests = request_profile(30.0, 0.8, 1.0) + [(MODE_REQ_OPEN, 0.0)] * 250
+    controller = Controller(rig_params(method=method, drag_nm_s_rad=drag_nm_s_rad), DT_S)
+    rig = EngineClutchRig(drag_nm_s_rad=drag_nm_s_rad)
+    records = run_controller(controller, (1.1, 0.1), requests, 12, seed=4, torque_noise_nm=2.0, rig=rig)
+    assert all(record.learned_ticks for record in records)
+    assert abs(records[-1].achieved_nm / records[-1].requested_nm - 1.0) <= 0.02, records[-1]
 
 
 @pytest.mark.parametrize("method", ["independent", "rls"])
