@@ -446,7 +446,11 @@ class IndependentAdapter:
         self.delta_bar = delta_bar      # delta of the latest closed engagement (W26)
         self.n_delta = n_delta          # its number of band samples
         self.m_lambda = m_lambda        # W27 m (capped)
-        # W26 sums of the open engagement's band samples (least squares of the band's line)
+        self._open_engagement()
+
+    def _open_engagement(self) -> None:
+        """Empty the open engagement's accumulators."""
+        # W26 sums of the band samples (least squares of the band's line)
         self._n = 0
         self._s_pp = self._s_pq = self._s_qq = self._s_tp = self._s_tq = 0.0
         # weighted mean of F[f_n']/phi over the alpha samples: d(ln alpha_hat)/d(beta) of the alpha fit
@@ -527,10 +531,7 @@ class IndependentAdapter:
                 self.lambda_bar = self.lambda_n + beta
                 self.delta_bar = delta
                 self.n_delta = self._n
-        self._n = 0
-        self._s_pp = self._s_pq = self._s_qq = self._s_tp = self._s_tq = 0.0
-        self._w_sum = 0.0
-        self._rho_bar = 0.0
+        self._open_engagement()
 
 
 class RlsAdapter:
