@@ -20,8 +20,6 @@ import can
 from clutchd.bus.faulty import FaultInjector, FaultyBus
 from clutchd.bus.loopback import LoopbackBus
 from clutchd.clock import SimClock
-from clutchd.core.feedforward import pressure_for_torque
-from clutchd.core.tptm import MonotoneMap
 from clutchd.core.types import CTRL_FALLBACK, CTRL_TORQUE
 from clutchd.service import FAULT_FLAG_BUS, Service
 from ecu_helpers import STEADY, Ecu
@@ -86,14 +84,11 @@ def run_service(cfg, plan, db, until_s: float, schedule=(), extra=None, script=N
     restbus.extra = extra
     run = Run(service, restbus, injector)
 
-    fn = MonotoneMap(cfg.control.tptm.pressure_bar, cfg.control.tptm.torque_nm, "tptm")
-
     def hook(t, inp, out):
-        # the feedforward's target for the request and the current learned values (W37/W38), on
-        # the branch of the valve's play it is on
+        # the feedforward's target for the request and the current learned values (W37/W38, the
+        # valve's play and the drag), before its rate limit
         req = inp.clutch_torque_req_nm
-        target = (pressure_for_torque(fn, abs(req), out.slope_gain, out.parallel_shift_bar)
-                  + service.controller.feedforward.play_offset_bar if math.isfinite(req) else math.nan)
+        target = service.controller.feedforward.target_bar if math.isfinite(req) else math.nan
         run.ticks.append((t, out.ctrl_mode, out.target_pressure_bar, service.link.state,
                           out.fault_flags, target))
         if script is not None:

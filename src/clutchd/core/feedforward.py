@@ -93,7 +93,7 @@ class Feedforward:
     """Target pressure and current per clutch mode request, clamped and rate-limited."""
 
     __slots__ = ("params", "fallback", "fn", "hn", "p_bar", "current_ma", "ctrl_mode",
-                 "play_offset_bar", "_up", "_down", "_fallback_step", "_valve_bar", "_falling")
+                 "target_bar", "_up", "_down", "_fallback_step", "_valve_bar", "_falling")
 
     def __init__(self, params: FeedforwardParams, fallback: FallbackParams, fn: MonotoneMap, dt_s: float) -> None:
         self.params = params
@@ -108,7 +108,7 @@ class Feedforward:
         self.ctrl_mode = CTRL_FALLBACK
         self._valve_bar = 0.0           # the valve position the commands so far leave (play model)
         self._falling = False           # torque mode on the falling branch of the play
-        self.play_offset_bar = 0.0      # what the play inversion added to W37 this tick (0 or -h)
+        self.target_bar = self.p_bar    # this tick's target before the rate limit (W37, play, clamps)
 
     def current_for_pressure(self, p_bar: float) -> float:
         """W39: c_t = h_n^-1(p_t); at or below the CPM floor pressure the lowest current."""
@@ -151,11 +151,12 @@ class Feedforward:
                         self._falling = True
                     elif wanted > p.play_deadband_bar:
                         self._falling = False
-                    self.play_offset_bar = -2.0 * play_half_bar if self._falling else 0.0
-                    target += self.play_offset_bar
+                    if self._falling:
+                        target -= 2.0 * play_half_bar
             # clamp, as min(max(target, p_min), p_max) (a NaN passes through)
             target = p.p_min_bar if p.p_min_bar > target else target
             target = p.p_max_bar if p.p_max_bar < target else target
+        self.target_bar = target
         # rate limit, as min(max(target - previous, -down), up)
         previous = self.p_bar
         change = target - previous
@@ -164,7 +165,6 @@ class Feedforward:
         self.p_bar = p_t
         if mode != CTRL_TORQUE:
             self._falling = False
-            self.play_offset_bar = 0.0
         # the valve follows p_t only beyond +-h/2 (tptm.ActuatorModel, without its dead time)
         self._valve_bar = valve_after(self._valve_bar, p_t, play_half_bar)
         if p_t != previous:     # c_t is a function of p_t alone (W39)
