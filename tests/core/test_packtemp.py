@@ -33,9 +33,10 @@ def test_friction_factor_follows_pack_temperature_above_the_reference():
     pack = PackTemperature(PARAMS, REF_DEGC, DT)
     assert pack.step(0.0, REF_DEGC) == 1.0
     assert pack.step(0.0, 60.0) == pytest.approx(1.0 + PARAMS.friction_per_k * 20.0, rel=1e-12)
-    # a missing oil temperature keeps the last; NaN or negative power heats nothing
+    # a missing oil temperature keeps the last; NaN, infinite or negative power heats nothing
     rise = pack.rise_k
     assert pack.step(math.nan, math.nan) == pytest.approx(1.0 + PARAMS.friction_per_k * 20.0, rel=1e-12)
+    pack.step(math.inf, 60.0)
     pack.step(-100.0, 60.0)
     assert pack.rise_k == rise == 0.0
 
