@@ -33,7 +33,7 @@ from clutchd.bus.dbcmap import MappingConfig, MappingError, compile_plan
 from clutchd.bus.parser import ValidityParams
 from clutchd.configload import ConfigError, compose_file, load_dataclass, to_plain
 from clutchd.core.controller import ControllerParams
-from clutchd.core.schema import param, require
+from clutchd.params import param, require
 
 PKG_PREFIX = "pkg:"  # a DBC path "pkg:NAME" is a DBC shipped inside the clutchd package
 

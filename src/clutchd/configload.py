@@ -1,7 +1,7 @@
 """YAML -> frozen dataclasses, by reflection, with the key path and file line in every error.
 
 The parameter dataclasses of the core and the bus declare their own types,
-bounds (``clutchd.core.schema.param``) and cross-field rules (``__post_init__``);
+bounds (``clutchd.params.param``) and cross-field rules (``__post_init__``);
 this module only walks a YAML node tree against them. Using the composed node
 tree rather than ``yaml.safe_load`` keeps each value's line for the message:
 

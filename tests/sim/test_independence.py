@@ -6,10 +6,8 @@ import ast
 from importlib import resources
 from pathlib import Path
 
-ALLOWED_CORE = {"clutchd.core.schema"}     # stdlib-only parameter declaration helpers
 
-
-def test_sim_imports_nothing_of_the_core_but_schema():
+def test_sim_imports_nothing_of_the_core():
     offenders = []
     for path in Path(str(resources.files("clutchd.sim"))).rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
@@ -18,7 +16,5 @@ def test_sim_imports_nothing_of_the_core_but_schema():
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.module:
                 names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
-            offenders += [f"{path.name}: {n}" for n in names
-                          if n.startswith("clutchd.core") and n not in ALLOWED_CORE
-                          and not any(n.startswith(a + ".") for a in ALLOWED_CORE)]
+            offenders += [f"{path.name}: {n}" for n in names if n.startswith("clutchd.core")]
     assert offenders == []

@@ -43,7 +43,7 @@ from cantools.database.can import Database, Message, Signal
 
 from clutchd.bus.codec import FrameCodec, frame_key, raw_range
 from clutchd.bus.e2e import Protection, e2e_signal_names
-from clutchd.core.schema import param, require, table
+from clutchd.params import param, require, table
 from clutchd.core.types import INPUT_SIGNAL_NAMES, OUTPUT_SIGNAL_NAMES
 
 

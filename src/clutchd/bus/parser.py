@@ -56,7 +56,7 @@ from clutchd.bus.e2e import (
     E2E_CRC_ERROR,
     NO_COUNTER,
 )
-from clutchd.core.schema import param, require
+from clutchd.params import param, require
 from clutchd.core.types import TickInputs
 
 NAN = math.nan

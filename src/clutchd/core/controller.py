@@ -44,7 +44,7 @@ from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
 from clutchd.core.netorque import DrivelineParams, NetTorqueEstimator, NetTorqueParams
 from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
 from clutchd.core.packtemp import PackTemperature, PackThermalParams
-from clutchd.core.schema import require
+from clutchd.params import require
 from clutchd.core.slip import SlipDetector, SlipParams
 from clutchd.core.tptm import MonotoneMap, OpenClutchZero, TptmAdaptation, TptmParams
 from clutchd.core.types import MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs, TickOutputs

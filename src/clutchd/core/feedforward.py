@@ -44,7 +44,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from clutchd.core.schema import param, require, table
+from clutchd.params import param, require, table
 from clutchd.core.tptm import MonotoneMap, validate_monotone_table, valve_after
 from clutchd.core.types import CTRL_FALLBACK, CTRL_LOCKED, CTRL_OPEN, CTRL_TORQUE, MODE_REQ_LOCK, MODE_REQ_OPEN
 

@@ -19,7 +19,7 @@ import math
 import operator
 from dataclasses import dataclass
 
-from clutchd.core.schema import param, require
+from clutchd.params import param, require
 from clutchd.core.types import TickOutputs
 
 COUNTER_NAMES: tuple[str, ...] = (

@@ -120,7 +120,7 @@ from typing import Literal
 import numpy as np
 
 from clutchd.core.discretize import ticks_covering, zoh
-from clutchd.core.schema import param, require, table
+from clutchd.params import param, require, table
 from clutchd.core.types import TickInputs
 
 # GearActual on the bus: 15 = between gears (bus.md, TCU_1).

@@ -41,7 +41,7 @@ from typing import Literal
 import numpy as np
 
 from clutchd.core.discretize import zoh
-from clutchd.core.schema import param, require
+from clutchd.params import param, require
 
 # |G(j w)| = 1/sqrt(2) of w0^2/(s+w0)^2 at w = w0 * sqrt(sqrt(2) - 1)
 CUTOFF_3DB_PER_W0 = math.sqrt(math.sqrt(2.0) - 1.0)

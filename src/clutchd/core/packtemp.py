@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from clutchd.core.schema import param
+from clutchd.params import param
 
 FACTOR_MIN = 0.1   # phi_mu's floor: a factor near 0 would ask the feedforward for unbounded pressure
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from clutchd.core.schema import param, require
+from clutchd.params import param, require
 
 
 @dataclass(frozen=True)

@@ -122,7 +122,7 @@ import numpy as np
 
 from clutchd.core.discretize import ticks_covering, zoh
 from clutchd.core.observer import ObserverCoefficients, ObserverFilter
-from clutchd.core.schema import param, require, require_increasing, table
+from clutchd.params import param, require, require_increasing, table
 
 
 def validate_monotone_table(name: str, x: tuple[float, ...], y: tuple[float, ...]) -> None:

@@ -6,6 +6,7 @@ Entry points:
     ecus.VirtualVehicle(scenario, wire)                    step_to / frames_due / on_frame, .truth
     standin.run_open_loop(vv, t_end)                       drive it without the daemon
 
-The sim imports nothing from ``clutchd.core`` but the parameter helpers
-(``core.schema``): it must not agree with the estimator by construction.
+The sim imports nothing from the estimator's core (the parameter helpers it shares with it live in
+``clutchd.params``, which belongs to neither): it must not agree with the estimator by
+construction.
 """

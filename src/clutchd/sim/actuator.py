@@ -29,7 +29,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
-from clutchd.core.schema import param, require, require_increasing, table
+from clutchd.params import param, require, require_increasing, table
 from clutchd.sim.tables import Table
 
 

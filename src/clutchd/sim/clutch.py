@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from clutchd.core.schema import param, require, require_increasing, table
+from clutchd.params import param, require, require_increasing, table
 from clutchd.sim.tables import Table
 
 

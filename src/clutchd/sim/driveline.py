@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from clutchd.core.schema import param, require, table
+from clutchd.params import param, require, table
 
 KPH_PER_M_S = 3.6
 GRAVITY_M_S2 = 9.81

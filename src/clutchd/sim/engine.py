@@ -25,7 +25,7 @@ import math
 import random
 from dataclasses import dataclass
 
-from clutchd.core.schema import param, require
+from clutchd.params import param, require
 
 RPM_PER_RAD_S = 30.0 / math.pi
 PA_PER_BAR = 1e5

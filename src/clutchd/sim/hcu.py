@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from clutchd.core.schema import param, require, table
+from clutchd.params import param, require, table
 from clutchd.sim.driveline import KPH_PER_M_S
 from clutchd.sim.engine import ENGINE_RUNNING, RPM_PER_RAD_S, EngineEcu
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from clutchd.core.schema import param, require
+from clutchd.params import param, require
 from clutchd.sim.actuator import Actuator, ActuatorParams, PistonParams
 from clutchd.sim.clutch import ClutchPack, ClutchParams, ThermalParams
 from clutchd.sim.driveline import (GRAVITY_M_S2, KPH_PER_M_S, MotorParams, TransmissionParams,

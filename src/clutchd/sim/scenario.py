@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from clutchd.configload import load_dataclass
-from clutchd.core.schema import param, require
+from clutchd.params import param, require
 from clutchd.sim.engine import EngineEcuParams
 from clutchd.sim.hcu import DriveParams, IdleSlipParams
 from clutchd.sim.plant import PlantParams

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from clutchd.core.schema import param
+from clutchd.params import param
 
 
 @dataclass(frozen=True)

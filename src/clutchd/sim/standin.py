@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from clutchd.core.schema import param
+from clutchd.params import param
 from clutchd.sim.actuator import ActuatorParams
 from clutchd.sim.ecus import VirtualVehicle
 from clutchd.sim.hcu import MODE_LOCK, MODE_SLIP

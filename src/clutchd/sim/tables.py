@@ -1,4 +1,4 @@
-"""Piecewise-linear tables of the plant (the sim shares no code with clutchd.core).
+"""Piecewise-linear tables of the plant (the sim imports nothing of the estimator's core).
 
 A ``Table`` holds a strictly increasing x axis and y values and interpolates
 linearly, holding the end values outside the axis. It is called at the 1 ms
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from bisect import bisect_right
 
-from clutchd.core.schema import require, require_increasing
+from clutchd.params import require, require_increasing
 
 
 class Table:

@@ -28,7 +28,7 @@ from __future__ import annotations
 from array import array
 from dataclasses import dataclass, field
 
-from clutchd.core.schema import param, require, require_increasing, table
+from clutchd.params import param, require, require_increasing, table
 from clutchd.sim.tables import Table
 
 
