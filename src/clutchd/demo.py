@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import csv
 import multiprocessing as mp
-import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass, replace
 from pathlib import Path
+
+from tqdm import tqdm
 
 from clutchd import config as config_mod
 from clutchd import metrics
@@ -30,7 +31,8 @@ PAPER = {
 
 @dataclass(frozen=True)
 class Experiment:
-    name: str
+    name: str  # as the table and the figure's title say it
+    file: str  # the CSV's and PNG's name, without the suffix
     scenario: str
     method: str = "independent"
     torque_factor: float = 1.0
@@ -39,31 +41,26 @@ class Experiment:
 
 
 EXPERIMENTS = (
-    Experiment("idle-slip 400 s", "idle-slip"),
-    Experiment("idle-slip 1500 s, independent", "idle-slip-long"),
-    Experiment("idle-slip 1500 s, RLS", "idle-slip-long", method="rls"),
-    Experiment("idle-slip 1500 s, nothing learned", "idle-slip-long", learn=False),
-    Experiment("drive, c = 0.7", "drive", torque_factor=0.7),
-    Experiment("drive, c = 1.5", "drive", torque_factor=1.5),
+    Experiment("idle-slip 400 s", "idle-slip-400s-independent", "idle-slip"),
+    Experiment("idle-slip 1500 s, independent", "idle-slip-1500s-independent", "idle-slip-long"),
+    Experiment("idle-slip 1500 s, RLS", "idle-slip-1500s-rls", "idle-slip-long", method="rls"),
+    Experiment("idle-slip 1500 s, nothing learned", "idle-slip-1500s-nothing-learned",
+               "idle-slip-long", learn=False),
+    Experiment("drive, c = 0.7", "drive-c0.7", "drive", torque_factor=0.7),
+    Experiment("drive, c = 1.5", "drive-c1.5", "drive", torque_factor=1.5),
 )
 QUICK_DURATION_S = {"idle-slip": 120.0, "idle-slip-long": 240.0, "drive": 240.0}
 
-_progress = None  # per-worker shared counter of simulated seconds
+_simulated_s = None  # in a worker: shared with the others, each experiment's simulated time so far
 
 
-def _init_worker(progress) -> None:
-    global _progress
-    _progress = progress
+def _init_worker(simulated_s) -> None:
+    global _simulated_s
+    _simulated_s = simulated_s
 
 
-def _report(t_s: float, _end_s: float, last=[0.0]) -> None:  # noqa: B006 - per-process memo
-    if _progress is not None and t_s - last[0] >= 1.0:
-        with _progress.get_lock():
-            _progress.value += t_s - last[0]
-        last[0] = t_s
-
-
-def run_experiment(exp: Experiment, config_path: str | None, out_dir: str) -> dict:
+def run_experiment(i: int, exp: Experiment, config_path: str | None, out_dir: str) -> dict:
+    """In a worker of ``main``'s pool; ``i``: the experiment's slot in the shared progress."""
     from clutchd import hil
     from clutchd.sim.scenario import load_scenario, scenario_with
 
@@ -75,8 +72,12 @@ def run_experiment(exp: Experiment, config_path: str | None, out_dir: str) -> di
     if exp.duration_s is not None:
         changes["duration_s"] = exp.duration_s
     sc = scenario_with(sc, **changes)
+
+    def report(t_s: float, _end_s: float) -> None:
+        _simulated_s[i] = t_s
+
     t0 = time.perf_counter()
-    r = hil.closed_loop(sc, cfg, progress=_report)
+    r = hil.closed_loop(sc, cfg, progress=report)
     wall_s = time.perf_counter() - t0
     a = metrics.align(r)
     n_eng = metrics.engagements(a)
@@ -89,8 +90,7 @@ def run_experiment(exp: Experiment, config_path: str | None, out_dir: str) -> di
         fig["alpha_err"], fig["beta_err"] = metrics.learned_error(a, k)
     if n_eng >= 32:
         fig["track_converged"] = metrics.tracking_rms_nm(a, range(30, 33))
-    slug = "".join(c if c.isalnum() else "-" for c in exp.name).strip("-")
-    path = Path(out_dir) / f"{slug}.csv"
+    path = Path(out_dir) / f"{exp.file}.csv"
     _write_csv(path, a)
     fig["csv"] = str(path)
     fig["png"] = _plot(path.with_suffix(".png"), a, exp.name)
@@ -170,11 +170,6 @@ def table(figs: list[dict]) -> str:
     return "\n".join([line(head), "  ".join("-" * w for w in widths)] + [line(r) for r in rows])
 
 
-def _bar(done: float, total: float, width: int = 40) -> str:
-    frac = min(1.0, done / total) if total else 1.0
-    return f"\r[{'#' * int(frac * width):<{width}}] {done:6.0f}/{total:.0f} s simulated"
-
-
 def main(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -188,29 +183,24 @@ def main(args) -> int:
     for e in exps:
         total_s += e.duration_s if e.duration_s is not None else load_scenario(e.scenario).duration_s
     ctx = mp.get_context("spawn")
-    progress = ctx.Value("d", 0.0)
-    tty = sys.stderr.isatty()
+    simulated_s = ctx.Array("d", len(exps), lock=False)  # one writer a slot: no lock
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=ctx,
-                             initializer=_init_worker, initargs=(progress,)) as pool:
-        futures = [pool.submit(run_experiment, e, args.config, str(out)) for e in exps]
-        pending = set(futures)
-        while pending:
-            done = {f for f in pending if f.done()}
-            pending -= done
-            if tty:
-                print(_bar(progress.value, total_s), end="", file=sys.stderr, flush=True)
-            if pending:
-                time.sleep(0.2)
+    # on stderr, and only where that is a terminal (disable=None)
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs), mp_context=ctx, initializer=_init_worker,
+                             initargs=(simulated_s,)) as pool, \
+            tqdm(total=round(total_s), desc="simulated", unit="s", disable=None) as bar:
+        futures = [pool.submit(run_experiment, i, e, args.config, str(out)) for i, e in enumerate(exps)]
+        while wait(futures, timeout=0.2).not_done:
+            bar.update(int(sum(simulated_s)) - bar.n)
+        bar.update(bar.total - bar.n)
         figs = [f.result() for f in futures]
-    if tty:
-        print(_bar(total_s, total_s), file=sys.stderr)
     wall_s = time.perf_counter() - t0
     print(table(figs))
     print()
-    sim_s = sum(f["sim_s"] for f in figs)
-    print(f"{len(figs)} experiments, {sim_s:.0f} s simulated in {wall_s:.0f} s "
-          f"({sim_s / wall_s:.0f}x real time with {args.jobs} processes); CSV in {out}/")
     if all(f["png"] is None for f in figs):
         print("figures: pip install 'clutchd[plot]' (matplotlib) to get PNGs beside the CSVs")
+    sim_s = sum(f["sim_s"] for f in figs)
+    print(f"{len(figs)} experiments, {sim_s:.0f} s simulated in {wall_s:.0f} s "
+          f"({sim_s / wall_s:.0f}x real time with {args.jobs} processes); wrote:")
+    print("\n".join(p for f in figs for p in (f["csv"], f["png"]) if p is not None))
     return 0
