@@ -4,9 +4,12 @@ One ``Controller.step`` = validity, net torque, observer, slip detection, both
 TPTM adapters (independent and RLS run every tick), feedforward, outputs. The
 inputs are a repeating slip engagement (engine at idle, motor at rest, torque
 request ramping up and down) so the adaptation paths are exercised, not skipped.
+Measured with each clutch torque estimate in use (``control.observer.method``:
+paper, fused; both are computed every tick, the used one also drives the adapters'
+alignment filters), alternately, in one run.
 
-Run: /work/venv/bin/python benchmarks/bench_tick.py [ticks]
-Goal: median <= 30 us, p99 <= 60 us.
+Run: python benchmarks/bench_tick.py [ticks]
+Goal: median <= 30 us, p99 <= 60 us, with either estimate.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import sys
 import time
 
 from clutchd.core.controller import Controller, ControllerParams
+from clutchd.core.observer import ObserverParams
 from clutchd.core.types import MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs
 
 GOAL_MEDIAN_US = 30.0
@@ -36,7 +40,7 @@ def make_inputs(k: int, inp: TickInputs) -> None:
     inp.eng_speed_rad_s = IDLE_RAD_S - 0.1 * request_nm
     inp.mot_speed_rad_s = 0.0
     inp.eng_torque_nom_nm = request_nm + 2.0 * math.sin(0.7 * k)
-    inp.mot_torque_nm = 0.0
+    inp.mot_torque_nm = -request_nm      # the motor's speed loop holds it against the clutch
     inp.trans_in_speed_rad_s = 0.0
     inp.gear = 1.0
     inp.shift_active = 0.0
@@ -48,8 +52,9 @@ def make_inputs(k: int, inp: TickInputs) -> None:
     inp.request_valid = True
 
 
-def main(ticks: int = 20000) -> None:
-    controller = Controller(ControllerParams(), DT_S)
+def measure(method: str, ticks: int) -> tuple[list[float], int, int]:
+    """(sorted tick durations in us, engagements detected, ticks adapting) with ``method`` in use."""
+    controller = Controller(ControllerParams(observer=ObserverParams(method=method)), DT_S)
     inputs = [TickInputs() for _ in range(CYCLE_TICKS)]
     for k, inp in enumerate(inputs):
         make_inputs(k, inp)
@@ -70,17 +75,26 @@ def main(ticks: int = 20000) -> None:
     finally:
         gc.enable()
     durations_us.sort()
-    median = statistics.median(durations_us)
-    p99 = durations_us[int(0.99 * (len(durations_us) - 1))]
-    engagements = controller.detector.count
-    print(f"clutchd core tick, {ticks} ticks ({engagements} engagements detected, "
-          f"adaptation active on {100.0 * adapting / ticks:.0f} % of ticks):")
-    verdict = "ok" if median <= GOAL_MEDIAN_US else "MISSED"
-    print(f"  median {median:6.1f} us   goal <= {GOAL_MEDIAN_US:.0f} us   {verdict}")
-    verdict = "ok" if p99 <= GOAL_P99_US else "MISSED"
-    print(f"  p99    {p99:6.1f} us   goal <= {GOAL_P99_US:.0f} us   {verdict}")
-    print(f"  max    {durations_us[-1]:6.1f} us")
+    return durations_us, controller.detector.count, adapting
+
+
+def main(ticks: int = 20000) -> int:
+    missed = 0
+    for method in ("paper", "fused"):
+        durations_us, engagements, adapting = measure(method, ticks)
+        median = statistics.median(durations_us)
+        p99 = durations_us[int(0.99 * (len(durations_us) - 1))]
+        print(f"clutchd core tick, observer.method {method}, {ticks} ticks ({engagements} engagements detected, "
+              f"adaptation active on {100.0 * adapting / ticks:.0f} % of ticks):")
+        verdict = "ok" if median <= GOAL_MEDIAN_US else "MISSED"
+        missed += median > GOAL_MEDIAN_US
+        print(f"  median {median:6.1f} us   goal <= {GOAL_MEDIAN_US:.0f} us   {verdict}")
+        verdict = "ok" if p99 <= GOAL_P99_US else "MISSED"
+        missed += p99 > GOAL_P99_US
+        print(f"  p99    {p99:6.1f} us   goal <= {GOAL_P99_US:.0f} us   {verdict}")
+        print(f"  max    {durations_us[-1]:6.1f} us")
+    return 1 if missed else 0
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 20000)
+    sys.exit(main(int(sys.argv[1]) if len(sys.argv) > 1 else 20000))

@@ -82,7 +82,9 @@ def run_experiment(i: int, exp: Experiment, config_path: str | None, out_dir: st
     a = metrics.align(r)
     n_eng = metrics.engagements(a)
     fig = {"name": exp.name, "sim_s": sc.duration_s, "wall_s": wall_s, "engagements": n_eng,
-           "estimate_rms": metrics.estimate_rms_nm(a), "l_final": float(a.l_hat[-1]),
+           "estimate_rms": metrics.estimate_rms_nm(a),
+           "estimate_rms_paper": metrics.estimate_rms_nm(a, estimate="est_paper_nm"),
+           "estimate_rms_fused": metrics.estimate_rms_nm(a, estimate="est_fused_nm"), "l_final": float(a.l_hat[-1]),
            "l_true": float(a.l_true[-1])}
     if n_eng >= 3:
         fig["track_start"] = metrics.tracking_rms_nm(a, range(1, 4))
@@ -150,6 +152,9 @@ def table(figs: list[dict]) -> str:
     rows = [
         ("clutch torque estimate RMS error, Nm (idle-slip 400 s)", PAPER["estimate_rms"],
          _fmt(g("idle-slip 400 s", "estimate_rms")), _fmt(g(rls, "estimate_rms"))),
+        ("  the paper's observer / the fused filter, Nm", "-",
+         f'{_fmt(g("idle-slip 400 s", "estimate_rms_paper"))} / {_fmt(g("idle-slip 400 s", "estimate_rms_fused"))}',
+         f'{_fmt(g(rls, "estimate_rms_paper"))} / {_fmt(g(rls, "estimate_rms_fused"))}'),
         ("tracking RMS, engagements 1-3, nothing learned (nominal map), Nm", "-", unlearned, unlearned),
         ("tracking RMS, engagements 1-3, Nm (Table I)", PAPER["track_start"],
          _fmt(g(ind, "track_start")), _fmt(g(rls, "track_start"))),

@@ -109,6 +109,8 @@ class TickLog:
 
     t_s: list[float] = field(default_factory=list)
     est_clutch_torque_nm: list[float] = field(default_factory=list)
+    est_clutch_torque_paper_nm: list[float] = field(default_factory=list)
+    est_clutch_torque_fused_nm: list[float] = field(default_factory=list)
     target_pressure_bar: list[float] = field(default_factory=list)
     slope_gain: list[float] = field(default_factory=list)
     parallel_shift_bar: list[float] = field(default_factory=list)
@@ -120,6 +122,8 @@ class TickLog:
     def __call__(self, t_s: float, inp: TickInputs, out: TickOutputs) -> None:
         self.t_s.append(t_s)
         self.est_clutch_torque_nm.append(out.est_clutch_torque_nm)
+        self.est_clutch_torque_paper_nm.append(out.est_clutch_torque_paper_nm)
+        self.est_clutch_torque_fused_nm.append(out.est_clutch_torque_fused_nm)
         self.target_pressure_bar.append(out.target_pressure_bar)
         self.slope_gain.append(out.slope_gain)
         self.parallel_shift_bar.append(out.parallel_shift_bar)

@@ -31,7 +31,9 @@ class Aligned:
     """Tick log and truth as equal-length arrays."""
 
     t_s: np.ndarray
-    est_nm: np.ndarray
+    est_nm: np.ndarray            # the estimate clutchd used (ObserverParams.method)
+    est_paper_nm: np.ndarray      # the paper observer's, beside it (W8-W13)
+    est_fused_nm: np.ndarray      # the fused filter's (core/fused.py)
     true_nm: np.ndarray
     req_nm: np.ndarray
     mode_req: np.ndarray
@@ -52,7 +54,9 @@ def align(result) -> Aligned:
     col = lambda name: np.asarray(truth[name][:n], dtype=float)  # noqa: E731
     tick = lambda values: np.asarray(values[:n], dtype=float)  # noqa: E731
     return Aligned(
-        t_s=tick(ticks.t_s), est_nm=tick(ticks.est_clutch_torque_nm), true_nm=col("clutch_torque_nm"),
+        t_s=tick(ticks.t_s), est_nm=tick(ticks.est_clutch_torque_nm),
+        est_paper_nm=tick(ticks.est_clutch_torque_paper_nm), est_fused_nm=tick(ticks.est_clutch_torque_fused_nm),
+        true_nm=col("clutch_torque_nm"),
         req_nm=col("clutch_torque_req_nm"), mode_req=col("clutch_mode_req"), locked=col("locked"),
         engagement=col("engagement_index"), slip_engaged=tick(ticks.slip_engaged),
         alpha_hat=tick(ticks.slope_gain), beta_hat=tick(ticks.parallel_shift_bar), l_hat=tick(ticks.torque_constant),
@@ -68,9 +72,11 @@ def slipping(a: Aligned) -> np.ndarray:
     return (a.mode_req == MODE_SLIP) & (a.locked < 0.5) & (a.req_nm > 0.0)
 
 
-def estimate_rms_nm(a: Aligned, t_from_s: float = 0.0, t_to_s: float = np.inf) -> float:
+def estimate_rms_nm(a: Aligned, t_from_s: float = 0.0, t_to_s: float = np.inf,
+                    estimate: str = "est_nm") -> float:
+    """RMS error during slip of ``estimate``: the one used, ``est_paper_nm`` or ``est_fused_nm``."""
     m = slipping(a) & (a.t_s >= t_from_s) & (a.t_s < t_to_s)
-    return _rms(a.est_nm[m] - a.true_nm[m])
+    return _rms(getattr(a, estimate)[m] - a.true_nm[m])
 
 
 def holds(a: Aligned) -> np.ndarray:

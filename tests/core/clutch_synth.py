@@ -22,7 +22,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from clutchd.core.controller import Controller, ControllerParams
-from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
+from clutchd.core.observer import ClutchTorqueObserver, ObserverFilter, ObserverParams
 from clutchd.core.packtemp import PackThermalParams
 from clutchd.core.slip import SlipDetector, SlipParams
 from clutchd.core.tptm import MonotoneMap, TptmAdaptation, TptmParams
@@ -124,7 +124,7 @@ class Pipeline:
         obs = ClutchTorqueObserver(observer, J_E_KGM2, DT_S)
         fn = MonotoneMap(tptm.pressure_bar, tptm.torque_nm, "tptm")
         r = tptm.rls
-        adaptation = TptmAdaptation(tptm, fn, obs.coeffs, DT_S, 1.0, 0.0, fn.x_floor, fn.x_floor, 0, 0,
+        adaptation = TptmAdaptation(tptm, fn, lambda: ObserverFilter(obs.coeffs), DT_S, 1.0, 0.0, fn.x_floor, fn.x_floor, 0, 0,
                                     (1.0, 0.0), ((r.p0_alpha, 0.0), (0.0, r.p0_beta_bar2)))
         return cls(obs, SlipDetector(slip, DT_S), adaptation)
 
@@ -185,10 +185,12 @@ def run_engagements(pipeline: Pipeline, truths: list[tuple[float, float]], profi
     return results
 
 
-def rig_params(**tptm) -> ControllerParams:
-    """The controller's parameters for the rig (``tptm``: TptmParams fields): its clutch
-    neither heats nor drags (unless the rig is built with a drag)."""
-    return ControllerParams(pack_thermal=RIG_THERMAL, tptm=TptmParams(**{"drag_nm_s_rad": 0.0, **tptm}))
+def rig_params(observer: str = ObserverParams().method, **tptm) -> ControllerParams:
+    """The controller's parameters for the rig (``tptm``: TptmParams fields; ``observer``: the
+    estimate used, ObserverParams.method): its clutch neither heats nor drags (unless the rig is
+    built with a drag)."""
+    return ControllerParams(pack_thermal=RIG_THERMAL, observer=ObserverParams(method=observer),
+                            tptm=TptmParams(**{"drag_nm_s_rad": 0.0, **tptm}))
 
 
 def request_profile(peak_nm: float, ramp_s: float, hold_s: float) -> list[tuple[int, float]]:

@@ -42,15 +42,15 @@ def test_closed_loop_torque_tracking_improves_to_within_2_percent(method):
 @pytest.mark.parametrize("method", ["independent", "rls"])
 @pytest.mark.parametrize("offset_nm", [2.0, -2.0])
 def test_the_engine_torque_offset_is_the_maps_zero_not_its_shift(method, offset_nm):
-    """An engine ECU reporting 2 Nm too much (or too little) puts that offset into T_ec_hat. Measured
-    as the zero while the clutch is released between engagements and subtracted, it leaves the
-    learned map and the tracking as with an exact torque; without the zero (time constant 0) the
-    offset is learned as a shift and the hold misses its request by over 5 %."""
+    """An engine ECU reporting 2 Nm too much (or too little) puts that offset into the paper
+    observer's T_ec_hat. Measured as the zero while the clutch is released between engagements and
+    subtracted, it leaves the learned map and the tracking as with an exact torque; without the zero
+    (time constant 0) the offset is learned as a shift and the hold misses its request by over 5 %."""
     truth = (1.1, 0.1)
     requests = request_profile(30.0, 0.8, 1.0) + [(MODE_REQ_OPEN, 0.0)] * 250
     achieved = {}
     for tau_s in (1.0, 0.0):
-        controller = Controller(rig_params(method=method, zero_time_constant_s=tau_s), DT_S)
+        controller = Controller(rig_params("paper", method=method, zero_time_constant_s=tau_s), DT_S)
         records = run_controller(controller, truth, requests, 12, seed=4, torque_noise_nm=2.0,
                                  torque_offset_nm=offset_nm)
         achieved[tau_s] = records[-1].achieved_nm / records[-1].requested_nm - 1.0
@@ -60,6 +60,27 @@ def test_the_engine_torque_offset_is_the_maps_zero_not_its_shift(method, offset_
             assert abs(alpha / truth[0] - 1.0) <= 0.02 and abs(beta - truth[1]) <= 0.03, (alpha, beta)
     assert abs(achieved[1.0]) <= 0.02
     assert abs(achieved[0.0]) > 0.05
+
+
+@pytest.mark.parametrize("method", ["independent", "rls"])
+@pytest.mark.parametrize("offset_nm", [2.0, -2.0])
+def test_the_fused_estimate_learns_the_engine_torque_offset_while_the_clutch_is_open(method, offset_nm):
+    """The fused filter carries the engine ECU's error as a state, pinned while the clutch is open
+    (T_ec = the drag): the offset is learned there, not by the map's zero, and the map and the
+    tracking come out as with an exact torque even with the zero switched off (alpha within the
+    HIL's 3 %: one torque level leaves alpha and beta correlated, the hold is what shows)."""
+    truth = (1.1, 0.1)
+    requests = request_profile(30.0, 0.8, 1.0) + [(MODE_REQ_OPEN, 0.0)] * 250
+    for tau_s in (1.0, 0.0):
+        controller = Controller(rig_params("fused", method=method, zero_time_constant_s=tau_s), DT_S)
+        records = run_controller(controller, truth, requests, 12, seed=4, torque_noise_nm=2.0,
+                                 torque_offset_nm=offset_nm)
+        # T_e_nom = T_e + offset, so the engine torque error d_e = T_e - l T_e_nom = -offset
+        assert controller.fused.d_e == pytest.approx(-offset_nm, abs=0.2)
+        assert abs(controller.zero.zero_nm) <= 0.2
+        alpha, beta = controller.adaptation.alpha, controller.adaptation.beta
+        assert abs(alpha / truth[0] - 1.0) <= 0.03 and abs(beta - truth[1]) <= 0.03, (alpha, beta)
+        assert abs(records[-1].achieved_nm / records[-1].requested_nm - 1.0) <= 0.02
 
 
 @pytest.mark.parametrize("method", ["independent", "rls"])

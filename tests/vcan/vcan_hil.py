@@ -303,6 +303,8 @@ def session(truth_path, record_path, clutchd_stderr):
     t = truth["t_s"]
     aligned = metrics.Aligned(
         t_s=t - t[0], est_nm=first_after(t2, est, t), true_nm=truth["clutch_torque_nm"],
+        # only the estimate in use reaches the bus (CCU_2.EstClutchTorque)
+        est_paper_nm=np.full(len(t), np.nan), est_fused_nm=np.full(len(t), np.nan),
         req_nm=truth["clutch_torque_req_nm"], mode_req=truth["clutch_mode_req"], locked=truth["locked"],
         engagement=truth["engagement_index"],
         slip_engaged=first_after(t2, decode(db, CCU_2_ID, d2, "SlipEngaged"), t),

@@ -3,7 +3,9 @@
     1. sample      read each input of ``TickInputs`` once
     2. validity    measurements valid? request valid and usable?
     3. net torque  torque constant l (N7-N22, netorque.py): T_e = l * T_e_nom
-    4. observer    T_ec_hat from T_e and w_e (W8-W13, observer.py)
+    4. observer    T_ec_hat: the paper's from T_e and w_e (W8-W13, observer.py) and the fused one
+                   from both inertias (fused.py); ``ObserverParams.method`` says which is used,
+                   the other is reported beside it
     5. detection   slip-engagement conditions and events (W14-W16, slip.py) on T_ec_hat
                    less the pack's drag
     6. adaptation  actuator/observer-aligned TPTM adapters (W17-W36, tptm.py), on those
@@ -42,12 +44,13 @@ from clutchd.core.feedforward import Feedforward, FallbackParams, FeedforwardPar
 from clutchd.core.gate import GateParams
 from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
 from clutchd.core.netorque import DrivelineParams, NetTorqueEstimator, NetTorqueParams
-from clutchd.core.observer import ClutchTorqueObserver, ObserverParams
+from clutchd.core.fused import FusedEstimator, FusedModel, FusedResponse
+from clutchd.core.observer import ClutchTorqueObserver, ObserverFilter, ObserverParams
 from clutchd.core.packtemp import PackTemperature, PackThermalParams
 from clutchd.params import require
 from clutchd.core.slip import SlipDetector, SlipParams
 from clutchd.core.tptm import MonotoneMap, OpenClutchZero, TptmAdaptation, TptmParams
-from clutchd.core.types import MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs, TickOutputs
+from clutchd.core.types import GEAR_NEUTRAL, MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs, TickOutputs
 
 ENGAGEMENT_COUNT_WRAP = 65536     # CCU_2.EngagementCount is 16 bits and wraps
 
@@ -77,7 +80,7 @@ class ControllerParams:
 class Controller:
     """The functional core: ``step(inp) -> out`` once per tick of ``dt_s``."""
 
-    __slots__ = ("params", "dt_s", "netorque", "observer", "detector", "zero", "pack", "adaptation", "feedforward",
+    __slots__ = ("params", "dt_s", "netorque", "observer", "fused", "_use_fused", "_gear_neutral", "detector", "zero", "pack", "adaptation", "feedforward",
                  "out", "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
                  "_p_applied_max", "_oil_min", "_oil_max", "_holdoff_ticks", "_since_delivered", "_from_release",
                  "_applied_seen", "_drag_nm_s_rad", "_drag_nm")
@@ -93,12 +96,18 @@ class Controller:
         self.dt_s = dt_s
         self.netorque = NetTorqueEstimator(params.netorque, params.driveline, dt_s,
                                            state.l_hat, state.l_avg, state.n_periods)
-        self.observer = ClutchTorqueObserver(params.observer, params.driveline.J_e_kgm2, dt_s)
+        obs, line = params.observer, params.driveline
+        self.observer = ClutchTorqueObserver(obs, line.J_e_kgm2, dt_s)
+        self.fused = FusedEstimator(FusedModel(obs.fused, line.J_e_kgm2, line.J_m_kgm2, dt_s), obs.reinit_after_s,
+                                    obs.settle_s, obs.speed_abs_max_rad_s, obs.torque_abs_max_nm)
+        self._use_fused = obs.method == "fused"
+        fused, coeffs = self.fused, self.observer.coeffs
+        make_filter = (lambda: FusedResponse(fused)) if self._use_fused else (lambda: ObserverFilter(coeffs))
         self.detector = SlipDetector(params.slip, dt_s, state.engagements)
         self.zero = OpenClutchZero(params.tptm, dt_s)
         self.pack = PackTemperature(params.pack_thermal, params.tptm.temp_ref_degc, dt_s)
         fn = MonotoneMap(params.tptm.pressure_bar, params.tptm.torque_nm, "tptm")
-        self.adaptation = TptmAdaptation(params.tptm, fn, self.observer.coeffs, dt_s, state.alpha, state.beta_bar,
+        self.adaptation = TptmAdaptation(params.tptm, fn, make_filter, dt_s, state.alpha, state.beta_bar,
                                          state.lambda_bar, state.delta_bar, state.n_delta, state.m_lambda,
                                          state.rls_x, state.rls_p)
         self.feedforward = Feedforward(params.feedforward, params.fallback, fn, dt_s)
@@ -164,21 +173,32 @@ class Controller:
         if math.isfinite(t_e):
             self._est_eng_torque = t_e
 
-        # 4. observer (W8-W9, exact ZOH); holds on invalid data
-        observer = self.observer
-        t_ec_hat = observer.step(t_e, w_e, measurements_ok)
+        # the pack's drag b (w_e - w_m), oil shear at any pressure, is not the map's torque
+        # (nor an engagement's); a non-finite slip has none
+        slip_rad_s = w_e - w_m
+        drag_nm = self._drag_nm_s_rad * slip_rad_s
+        drag_nm = drag_nm if math.isfinite(drag_nm) else 0.0
 
+        # 4. clutch torque: the paper's observer (W8-W9, exact ZOH) and the fused filter; both
+        # hold on invalid data. The fused one sees the clutch open on an open request with the
+        # command below the touch point, and the gearbox in neutral only when TCU_1 says so
+        observer = self.observer
+        t_ec_paper = observer.step(t_e, w_e, measurements_ok)
         adaptation = self.adaptation
+        open_request = (request_ok and mode_req == MODE_REQ_OPEN
+                        and p_applied < adaptation.touch_point_bar())
+        t_ec_fused = self.fused.step(t_e, inp.mot_torque_nm, w_e, w_m, drag_nm, open_request,
+                                     inp.gear == GEAR_NEUTRAL, measurements_ok)
+        if self._use_fused:
+            t_ec_hat, settled = t_ec_fused, self.fused.settled
+        else:
+            t_ec_hat, settled = t_ec_paper, observer.settled
+
         if measurements_ok:
             # 5. slip-engagement detection (W14-W16), torque signed by the slip direction
             detector = self.detector
-            slip_rad_s = w_e - w_m
-            # the pack's drag b (w_e - w_m), oil shear at any pressure, is not the map's torque
-            # (nor an engagement's); a non-finite slip has none
-            drag_nm = self._drag_nm_s_rad * slip_rad_s
-            drag_nm = drag_nm if math.isfinite(drag_nm) else 0.0
             self._drag_nm = abs(drag_nm)
-            data_ok = detector.step(p_applied, slip_rad_s, t_ec_hat - drag_nm, observer.settled)
+            data_ok = detector.step(p_applied, slip_rad_s, t_ec_hat - drag_nm, settled)
             self._from_release = commanded and (self._from_release or detector.released)
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
@@ -212,7 +232,10 @@ class Controller:
         out.target_pressure_bar = ff.p_bar
         out.target_current_ma = ff.current_ma
         out.ctrl_mode = ff.ctrl_mode
-        out.est_clutch_torque_nm = self.observer.t_ec_hat_nm
+        paper, fused = self.observer.t_ec_hat_nm, self.fused.t_ec
+        out.est_clutch_torque_nm = fused if self._use_fused else paper
+        out.est_clutch_torque_paper_nm = paper
+        out.est_clutch_torque_fused_nm = fused
         out.est_eng_torque_nm = self._est_eng_torque
         out.slip_engaged = detector.engaged
         out.adapt_active = adaptation.active

@@ -28,7 +28,7 @@ COUNTER_NAMES: tuple[str, ...] = (
     "telemetry_nonfinite",
 )
 _TELEMETRY_FLOATS: tuple[str, ...] = (
-    "est_clutch_torque_nm", "est_eng_torque_nm", "slope_gain", "parallel_shift_bar", "torque_constant",
+    "est_clutch_torque_nm", "est_clutch_torque_paper_nm", "est_clutch_torque_fused_nm", "est_eng_torque_nm", "slope_gain", "parallel_shift_bar", "torque_constant",
 )
 _telemetry = operator.attrgetter(*_TELEMETRY_FLOATS)
 

@@ -35,12 +35,13 @@ discretized exactly (zero-order hold, matrix exponential once at start-up,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
 
 import numpy as np
 
 from clutchd.core.discretize import zoh
+from clutchd.core.fused import FusedParams
 from clutchd.params import param, require
 
 # |G(j w)| = 1/sqrt(2) of w0^2/(s+w0)^2 at w = w0 * sqrt(sqrt(2) - 1)
@@ -59,6 +60,13 @@ class ObserverParams:
     the virtual vehicle's, less); hence 3.5 Hz (3.0 Nm RMS).
     """
 
+    # paper by default: in gear (the shipped idle slip is braked in 1st) the fused filter is the
+    # engine side's alone, and its steady-state gain lags more than the paper's 3.5 Hz filter
+    # (idle-slip-long 1500 s: 4.15 against 3.04 Nm RMS); fused pays where the motor side sees T_ec
+    method: Literal["paper", "fused"] = param(
+        "paper", doc="the clutch torque estimate the adapters and CCU_2 use: paper (W8-W13, engine side) or "
+                     "fused (both inertias, fused.py); the other is computed beside it and reported")
+    fused: FusedParams = field(default_factory=FusedParams)
     bandwidth_hz: float = param(3.5, 0.05, 50.0, "Hz", "w0/(2 pi), or the -3 dB cut-off, see bandwidth_kind")
     bandwidth_kind: Literal["natural", "cutoff_3db"] = param(
         "natural", doc="natural: bandwidth_hz = w0/(2 pi); cutoff_3db: the -3 dB frequency of w0^2/(s+w0)^2")
@@ -69,6 +77,7 @@ class ObserverParams:
     torque_abs_max_nm: float = param(2000.0, 1.0, None, "Nm", "a larger |T_e| is treated as invalid")
 
     def __post_init__(self) -> None:
+        require(self.method in ("paper", "fused"), f"method: must be paper or fused, got {self.method!r}")
         require(self.bandwidth_kind in ("natural", "cutoff_3db"),
                 f"bandwidth_kind: must be natural or cutoff_3db, got {self.bandwidth_kind!r}")
 
@@ -173,6 +182,12 @@ class ClutchTorqueObserver:
         self._since_start_ticks += 1
         self.settled = self._since_start_ticks >= self._settle_ticks
         return self.t_ec_hat_nm
+
+
+class TorqueFilter(Protocol):
+    """An estimator's response from the true clutch torque to its estimate (the adapters' F[.])."""
+
+    def step(self, u: float) -> float: ...
 
 
 class ObserverFilter:

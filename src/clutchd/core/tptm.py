@@ -11,7 +11,8 @@ Symbols and units:
     alpha     slope gain, beta parallel shift of the x-axis: T = alpha f_n(p_t - beta)   -, bar
     phi_mu    friction factor of the pack's predicted temperature (packtemp.py):
               T = alpha phi_mu f_n(p_t - beta), alpha and beta learned at temp_ref_degc   -
-    F[.]      the observer's own filter w0^2/(s+w0)^2 (observer.ObserverFilter)
+    F[.]      the clutch torque estimator's own response: the paper observer's w0^2/(s+w0)^2
+              (observer.ObserverFilter) or the fused filter's (fused.FusedResponse)
 
 Time alignment (method.md 3), what clutchd does: the *model prediction* is
 passed through the same dynamics the measurement went through. T_ec_hat lags
@@ -115,13 +116,14 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_left, bisect_right
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
 from clutchd.core.discretize import ticks_covering, zoh
-from clutchd.core.observer import ObserverCoefficients, ObserverFilter
+from clutchd.core.observer import TorqueFilter
 from clutchd.params import param, require, require_increasing, table
 
 
@@ -426,7 +428,7 @@ class IndependentAdapter:
                  "delta_bar", "n_delta", "m_lambda", "_n", "_s_pp", "_s_pq", "_s_qq", "_s_tp", "_s_tq", "_w_sum",
                  "_rho_bar")
 
-    def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
+    def __init__(self, params: TptmParams, fn: MonotoneMap, make_filter: Callable[[], TorqueFilter], dt_s: float,
                  alpha: float, beta: float, lambda_bar: float, delta_bar: float, n_delta: int,
                  m_lambda: int) -> None:
         self.fn = fn
@@ -435,8 +437,8 @@ class IndependentAdapter:
         self._p = params.independent
         self.alpha_min, self.alpha_max = params.alpha_min, params.alpha_max
         self.beta_min, self.beta_max = params.beta_min_bar, params.beta_max_bar
-        self._f_value = ObserverFilter(coeffs)
-        self._f_slope = ObserverFilter(coeffs)
+        self._f_value = make_filter()
+        self._f_slope = make_filter()
         self.phi_nm = 0.0
         self.phi_slope_nm_per_bar = 0.0
         self.eps_nm = 0.0
@@ -541,14 +543,14 @@ class RlsAdapter:
                  "_f_value", "_f_slope", "_q1", "_q2", "alpha", "beta", "p11", "p12", "p22",
                  "innovation_nm", "s_nm2", "k_alpha", "k_beta")
 
-    def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
+    def __init__(self, params: TptmParams, fn: MonotoneMap, make_filter: Callable[[], TorqueFilter], dt_s: float,
                  x: tuple[float, float], p: tuple[tuple[float, float], tuple[float, float]]) -> None:
         self.fn = fn
         self._p = params.rls
         self.alpha_min, self.alpha_max = params.alpha_min, params.alpha_max
         self.beta_min, self.beta_max = params.beta_min_bar, params.beta_max_bar
-        self._f_value = ObserverFilter(coeffs)
-        self._f_slope = ObserverFilter(coeffs)
+        self._f_value = make_filter()
+        self._f_slope = make_filter()
         # Q per data tick: random walk of the clutch with use
         self._q1 = params.rls.q_alpha_per_s * dt_s
         self._q2 = params.rls.q_beta_bar2_per_s * dt_s
@@ -698,15 +700,15 @@ class TptmAdaptation:
                  "active", "oil_temp_degc", "_beta_per_k", "_temp_ref_degc",
                  "implausible", "_reverse_max_nm", "_capacity_gain", "_capacity_shift_bar", "_capacity_margin_nm")
 
-    def __init__(self, params: TptmParams, fn: MonotoneMap, coeffs: ObserverCoefficients, dt_s: float,
+    def __init__(self, params: TptmParams, fn: MonotoneMap, make_filter: Callable[[], TorqueFilter], dt_s: float,
                  alpha: float, beta: float, lambda_bar: float, delta_bar: float, n_delta: int, m_lambda: int,
                  rls_x: tuple[float, float], rls_p: tuple[tuple[float, float], tuple[float, float]]) -> None:
         self.fn = fn
         self.actuator = ActuatorModel(params.actuator_delay_s, params.actuator_lag_s,
                                       params.actuator_play_temp_degc, params.actuator_play_bar, dt_s)
-        self.independent = IndependentAdapter(params, fn, coeffs, dt_s, alpha, beta, lambda_bar, delta_bar,
+        self.independent = IndependentAdapter(params, fn, make_filter, dt_s, alpha, beta, lambda_bar, delta_bar,
                                               n_delta, m_lambda)
-        self.rls = RlsAdapter(params, fn, coeffs, dt_s, rls_x, rls_p)
+        self.rls = RlsAdapter(params, fn, make_filter, dt_s, rls_x, rls_p)
         self.use_rls = params.method == "rls"
         self._learn = params.learn
         self.friction_factor = 1.0

@@ -26,6 +26,8 @@ MODE_REQ_OPEN = 0
 MODE_REQ_SLIP = 1
 MODE_REQ_LOCK = 2
 
+GEAR_NEUTRAL = 0.0               # TCU_1.GearActual of neutral
+
 # Control mode reported by clutchd (CCU_1.CtrlMode).
 CTRL_OPEN = 0
 CTRL_TORQUE = 1
@@ -89,7 +91,9 @@ class TickOutputs:
     target_pressure_bar: float = 0.0      # p_t (CCU_1.TargetPistonPress)
     target_current_ma: float = 0.0        # c_t (CCU_1.TargetSolCurrent)
     ctrl_mode: int = CTRL_FALLBACK        # CCU_1.CtrlMode
-    est_clutch_torque_nm: float = 0.0     # T_ec_hat (CCU_2.EstClutchTorque)
+    est_clutch_torque_nm: float = 0.0     # T_ec_hat (CCU_2.EstClutchTorque), ObserverParams.method's
+    est_clutch_torque_paper_nm: float = 0.0   # the paper observer's T_ec_hat (W8-W13)
+    est_clutch_torque_fused_nm: float = 0.0   # the fused filter's (fused.py)
     est_eng_torque_nm: float = 0.0        # l_hat * T_e_nom (CCU_2.EstEngTorque)
     slip_engaged: bool = False            # CCU_2.SlipEngaged
     adapt_active: bool = False            # CCU_2.AdaptActive
