@@ -9,7 +9,11 @@ of the daemon (process CPU minus the sender thread's own), in % of one core.
 
     python benchmarks/bench_loop.py [--seconds 60]
 
-Goal: p99 lateness <= 0.25 ms and the loop under 5 % of one core.
+Goals (issue 2, as issue 19 sets them), every one from this one run: clutchd's p99 lateness
+within 1.25x the idle timerfd loop's p99 (the third row) and at least 5x better than the same
+schedule on ``asyncio.sleep``, at <= 5 % of one core. The absolute p99 <= 0.25 ms is judged only
+where the idle loop itself wakes within 0.25 ms: on a machine whose idle wake-ups are late it
+cannot be seen. Exit status 1 if a goal judged here is missed.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from clutchd.service import Service  # noqa: E402
 
 PERIOD_S = 0.01
 P99_GOAL_MS, CPU_GOAL_PCT = 0.25, 5.0
+IDLE_RATIO_MAX, SLEEP_RATIO_MIN = 1.25, 5.0   # clutchd / idle loop p99, asyncio.sleep / clutchd p99
 FRAMES = {
     "EMS_1": {"EngSpeed": 800.0, "EngTorqueNom": 40.0},
     "MCU_1": {"MotSpeed": 0.0},
@@ -126,16 +131,30 @@ def main() -> int:
     for name, r in rows:
         print(f"{name:<20}{r['median_ms']:>10.3f}{r['p99_ms']:>9.3f}{r['max_ms']:>9.3f}{r['skipped']:>9d}"
               f"{r['cpu_pct']:>8.2f}{r['frames_per_s']:>8.0f}")
-    clutchd, idle = rows[0][1], rows[2][1]
-    ok = clutchd["p99_ms"] <= P99_GOAL_MS and clutchd["cpu_pct"] < CPU_GOAL_PCT
-    print(f"goal: p99 <= {P99_GOAL_MS} ms and CPU < {CPU_GOAL_PCT:g} % of one core -> "
-          f"{'met' if ok else 'NOT met'}; p99 ratio asyncio.sleep/timerfd = "
-          f"{rows[1][1]['p99_ms'] / max(clutchd['p99_ms'], 1e-9):.1f}x, "
-          f"clutchd/idle loop = {clutchd['p99_ms'] / max(idle['p99_ms'], 1e-9):.1f}x")
-    if idle["p99_ms"] > P99_GOAL_MS:
-        print(f"note: this machine wakes even an idle loop with p99 {idle['p99_ms']:.2f} ms: "
-              f"the lateness goal cannot be measured here")
-    return 0
+    clutchd, sleep, idle = (r for _, r in rows)
+    measurable = idle["p99_ms"] <= P99_GOAL_MS   # else even an idle loop wakes later than the goal
+    goals = [  # (figure, measured, goal, met; None: not judged on this machine)
+        ("p99 clutchd / idle timerfd loop", f"{ratio(clutchd, idle):.2f}x", f"<= {IDLE_RATIO_MAX:g}x",
+         ratio(clutchd, idle) <= IDLE_RATIO_MAX),
+        ("p99 asyncio.sleep / clutchd", f"{ratio(sleep, clutchd):.2f}x", f">= {SLEEP_RATIO_MIN:g}x",
+         ratio(sleep, clutchd) >= SLEEP_RATIO_MIN),
+        ("CPU clutchd, % of one core", f"{clutchd['cpu_pct']:.2f}", f"<= {CPU_GOAL_PCT:g}",
+         clutchd["cpu_pct"] <= CPU_GOAL_PCT),
+        ("p99 clutchd, ms", f"{clutchd['p99_ms']:.3f}", f"<= {P99_GOAL_MS:g}",
+         clutchd["p99_ms"] <= P99_GOAL_MS if measurable else None),
+    ]
+    print(f"{'figure':<34}{'measured':>10}{'goal':>10}")
+    for name, measured, goal, ok in goals:
+        verdict = ("met" if ok else "NOT met") if ok is not None else (
+            f"cannot be measured here: this machine wakes even the idle timerfd loop with p99 "
+            f"{idle['p99_ms']:.3f} ms (> {P99_GOAL_MS:g} ms)")
+        print(f"{name:<34}{measured:>10}{goal:>10}  {verdict}")
+    return 1 if any(ok is False for *_, ok in goals) else 0
+
+
+def ratio(a: dict, b: dict) -> float:
+    """p99 lateness of a over b."""
+    return a["p99_ms"] / max(b["p99_ms"], 1e-9)
 
 
 if __name__ == "__main__":

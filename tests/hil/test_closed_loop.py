@@ -46,6 +46,9 @@ def test_idle_slip_estimate_rms_error(idle_long):
 
 
 def test_idle_slip_tracking_converged(idle_long):
+    """Each adapter's own engagements 1-3 -> 30-32, printed beside Table I (issue 19: issue 5's
+    60 % is asserted against the nominal map, below, not against these 1-3: RLS learns inside
+    the first ramp); asserted: the converged bound."""
     method, _, a = idle_long
     assert metrics.engagements(a) >= 60
     start = metrics.tracking_rms_nm(a, range(1, 4))
@@ -53,31 +56,6 @@ def test_idle_slip_tracking_converged(idle_long):
     print(f"\n[{method}] tracking RMS: engagements 1-3 {start:.2f} Nm, 30-32 {converged:.2f} Nm "
           f"(paper 10.2108 / 3.745)")
     assert converged <= TRACK_CONVERGED_MAX_NM
-
-
-# Issue 5's figures not met yet, by (test, method): strict xfails, so meeting one fails the suite
-# until it is taken off this list.
-NOT_MET = {
-    ("tracking", "rls"): (
-        "RLS tracks within 0.63 Nm over engagements 1-3 already (it learns the unit's deviation inside "
-        "the first ramp; the paper's converged figure is 3.745 Nm), and 30-32 (0.88 Nm) are set by the "
-        "EMS's +-2 % relative map error, which no idle signal observes (0.37 Nm with an exact engine "
-        "torque): not 60 % better; see issue 5"),
-}
-
-
-def _not_met(request, test: str, method: str) -> None:
-    reason = NOT_MET.get((test, method))
-    if reason:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=f"not met yet: {reason}"))
-
-
-def test_idle_slip_tracking_improves_60_percent_as_table_1(idle_long, request):
-    method, _, a = idle_long
-    _not_met(request, "tracking", method)
-    start = metrics.tracking_rms_nm(a, range(1, 4))
-    converged = metrics.tracking_rms_nm(a, range(30, 33))
-    assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * start
 
 
 @pytest.fixture(scope="module")
@@ -89,21 +67,24 @@ def idle_long_unlearned():
 
 
 def test_idle_slip_learning_tracks_60_percent_better_than_the_nominal_map(idle_long, idle_long_unlearned):
-    """Engagements 30-32 learned against the same engagements 1-3 with the nominal starting
-    values kept: what the learning buys, whatever the adapter's speed. The nominal map never
-    gets within the converged goal on this clutch."""
+    """Issue 5's 60 %, as issue 19 reads it, for both adapters: engagements 30-32 learned against
+    the same engagements 1-3 with the nominal starting values kept: what the learning buys,
+    whatever the adapter's speed. The nominal map never gets within the converged goal on this
+    clutch."""
     method, _, a = idle_long
     unlearned = metrics.tracking_rms_nm(idle_long_unlearned, range(1, 4))
+    unlearned_late = metrics.tracking_rms_nm(idle_long_unlearned, range(30, 33))
     converged = metrics.tracking_rms_nm(a, range(30, 33))
-    print(f"\n[{method}] tracking RMS: engagements 1-3 with nothing learned {unlearned:.2f} Nm, "
-          f"30-32 learned {converged:.2f} Nm (paper 10.2108 / 3.745)")
+    print(f"\n[{method}] tracking RMS: engagements 1-3 with nothing learned {unlearned:.2f} Nm "
+          f"(30-32 {unlearned_late:.2f} Nm), 30-32 learned {converged:.2f} Nm: "
+          f"{1.0 - converged / unlearned:.0%} better, goal >= {TRACK_IMPROVEMENT_MIN:.0%} "
+          f"(paper 10.2108 / 3.745)")
     assert converged <= (1.0 - TRACK_IMPROVEMENT_MIN) * unlearned
-    assert metrics.tracking_rms_nm(idle_long_unlearned, range(30, 33)) > TRACK_CONVERGED_MAX_NM
+    assert unlearned_late > TRACK_CONVERGED_MAX_NM
 
 
-def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long, request):
+def test_idle_slip_learned_values_match_the_truth_after_10_engagements(idle_long):
     method, _, a = idle_long
-    _not_met(request, "learned", method)
     worst_a = worst_b = 0.0
     for n in range(10, metrics.engagements(a) + 1):
         da, db = metrics.learned_error(a, metrics.closed_tick(a, n))
