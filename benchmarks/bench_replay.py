@@ -47,7 +47,7 @@ from clutchd import config as config_mod  # noqa: E402
 from clutchd import logio, replay  # noqa: E402
 
 GOAL_X_REAL_TIME = 300.0
-# replay's processes with helpers (replay._replay_in_stages, CsvSink)
+# replay's processes with helpers (replay.stages._replay_in_stages, CsvSink)
 FRONTEND, CONTROL, WRITER = "frontend process", "control (replay's own)", "CSV writer"
 REAL_DIR = (ROOT / ".." / "shared" / "data" / "real").resolve()
 

@@ -308,7 +308,7 @@ def test_helpers_only_for_a_long_log_with_a_core_to_spare(tmp_path, monkeypatch)
     short_log = tmp_path / "short.log"
     short_log.write_bytes(b"(1.0) can0 100#00\n")
     for idle, long_ok in ((2.0, True), (1.0, False), (None, None)):
-        monkeypatch.setattr(replay, "idle_cores", lambda idle=idle: idle)
+        monkeypatch.setattr(replay.stages, "idle_cores", lambda idle=idle: idle)
         assert replay.use_helpers(short_log) is False
         if long_ok is not None:
             assert replay.use_helpers(long_log) is long_ok
