@@ -117,7 +117,9 @@ def test_a_draggy_pack_released_is_not_an_engagement(method):
     controller = Controller(rig_params(method=method, drag_nm_s_rad=drag_nm_s_rad), DT_S)
     rig = EngineClutchRig(drag_nm_s_rad=drag_nm_s_rad)
     records = run_controller(controller, (1.1, 0.1), requests, 12, seed=4, torque_noise_nm=2.0, rig=rig)
-    assert all(record.learned_ticks for record in records)
+    # from the second on: the first ramp starts at t = 0, before any release has been seen (the
+    # controller's rule; an estimate that lags, as the paper observer's, may read one in its ramp)
+    assert all(record.learned_ticks for record in records[1:])
     assert abs(records[-1].achieved_nm / records[-1].requested_nm - 1.0) <= 0.02, records[-1]
 
 

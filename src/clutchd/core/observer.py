@@ -60,11 +60,8 @@ class ObserverParams:
     the virtual vehicle's, less); hence 3.5 Hz (3.0 Nm RMS).
     """
 
-    # paper by default: in gear (the shipped idle slip is braked in 1st) the fused filter is the
-    # engine side's alone, and its steady-state gain lags more than the paper's 3.5 Hz filter
-    # (idle-slip-long 1500 s: 4.15 against 3.04 Nm RMS); fused pays where the motor side sees T_ec
     method: Literal["paper", "fused"] = param(
-        "paper", doc="the clutch torque estimate the adapters and CCU_2 use: paper (W8-W13, engine side) or "
+        "fused", doc="the clutch torque estimate the adapters and CCU_2 use: paper (W8-W13, engine side) or "
                      "fused (both inertias, fused.py); the other is computed beside it and reported")
     fused: FusedParams = field(default_factory=FusedParams)
     bandwidth_hz: float = param(3.5, 0.05, 50.0, "Hz", "w0/(2 pi), or the -3 dB cut-off, see bandwidth_kind")
