@@ -201,3 +201,71 @@ def test_current_command_uses_the_true_cpm():
     plant = Plant(replace(PlantParams(), actuator=params))
     # 550 mA -> 4.6 bar on the CPM table, minus the offset
     assert plant.actuator.target_from_frame(99.0, 550.0) == pytest.approx(4.5)
+
+
+GAP_RAD = 0.00873           # 0.5 deg of lash at the output shaft
+
+
+def shaft_plant(backlash_rad: float, phi: float) -> Plant:
+    """3rd gear at 40 km/h, the shaft twisted by ``phi`` and the input turning faster than the wheel."""
+    p = lossless_params(gear=3, vehicle_speed_kph=40.0, engine_running=False)
+    plant = Plant(replace(p, vehicle=replace(p.vehicle, backlash_rad=backlash_rad)))
+    plant.phi = phi
+    plant.w_c = plant.w_m = plant.w_c * 1.05
+    return plant
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.3 * GAP_RAD, -0.49 * GAP_RAD])
+def test_backlash_carries_no_torque_inside_the_gap(phi):
+    plant = shaft_plant(GAP_RAD, phi)
+    assert plant.w_c / plant.ratio - plant.w_w > 1.0      # a damper would carry b_o x this
+    plant.advance(1)
+    assert plant.output_torque_nm == 0.0
+
+
+@pytest.mark.parametrize("beyond", [1e-4, 2e-3, -1e-4, -2e-3])
+def test_backlash_in_contact_is_the_shaft_without_lash_shifted_by_half_the_gap(beyond):
+    side = math.copysign(1.0, beyond)
+    lash = shaft_plant(GAP_RAD, side * GAP_RAD / 2 + beyond)
+    tight = shaft_plant(0.0, beyond)
+    lash.advance(1)
+    tight.advance(1)
+    assert tight.output_torque_nm != 0.0
+    assert lash.output_torque_nm == pytest.approx(tight.output_torque_nm, rel=1e-9)
+
+
+def test_backlash_is_crossed_freely_then_taken_up():
+    """From rest, a motor torque turns motor + input alone through the gap (J_mc dw = T_m, the
+    wheel still), then the shaft picks up the load."""
+    p = lossless_params(engine_running=False)
+    plant = Plant(replace(p, vehicle=replace(p.vehicle, backlash_rad=GAP_RAD)))
+    plant.motor_torque_nm = 20.0
+    J_mc = plant.J_m + plant.J_c
+    steps = 0
+    while plant.phi < GAP_RAD / 2:
+        w0 = plant.w_m
+        plant.advance(1)
+        steps += 1
+        assert plant.output_torque_nm == 0.0 and plant.w_w == 0.0
+        assert J_mc * (plant.w_m - w0) / plant.dt_s == pytest.approx(20.0, rel=1e-9)
+    # phi = (a t^2 / 2) / R with a = T_m / J_mc: the gap's half takes sqrt(gap R J_mc / T_m)
+    assert steps * plant.dt_s == pytest.approx(math.sqrt(GAP_RAD * plant.ratio * J_mc / 20.0), rel=0.05)
+    plant.advance(200)
+    assert plant.output_torque_nm > 0.0 and plant.w_w > 0.0
+
+
+def test_open_transmission_clutch_leaves_the_motor_to_the_clutch_and_itself():
+    """Neutral: capacity 0, so J_m dw_m = T_ec + T_m step by step, and the input is left alone."""
+    plant = Plant(lossless_params(engine_running=True, engine_speed_rpm=800.0))
+    plant.tc_capacity_nm = 0.0
+    plant.tc_locked = False
+    hold_pressure(plant, 2.0)
+    plant.motor_torque_nm = -15.0
+    for _ in range(250):        # slipping all along: the engine still well above the motor
+        w_m0, w_c0 = plant.w_m, plant.w_c
+        plant.advance(1)
+        assert plant.trans_clutch_torque_nm == 0.0 and not plant.tc_locked and not plant.ec_locked
+        assert plant.J_m * (plant.w_m - w_m0) / plant.dt_s == pytest.approx(
+            plant.clutch_torque_nm + plant.motor_torque_nm, rel=1e-9, abs=1e-9)
+        assert plant.w_c == w_c0 == 0.0
+    assert plant.clutch_torque_nm > 10.0

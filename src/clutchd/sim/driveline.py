@@ -11,6 +11,10 @@ output shaft through the total ratio R = i_t i_f. A shift is
              until w_m = w_c (the input speed is synchronised), then locks
     finish   capacity back to the locked value; GearActual = new gear
 
+Neutral (``Tcu.select_neutral``, the neutral idle-slip scenario): GearActual = 0,
+the transmission clutch open (capacity 0) and no shifts, so the motor and the
+transmission input are decoupled: J_m dw_m = T_ec + T_m.
+
 Units: rad/s, Nm, s, km/h where named.
 """
 
@@ -23,6 +27,7 @@ from clutchd.params import param, require, table
 KPH_PER_M_S = 3.6
 GRAVITY_M_S2 = 9.81
 GEAR_BETWEEN = 15        # TCU_1.GearActual while shifting
+GEAR_NEUTRAL = 0         # TCU_1.GearActual in neutral
 
 
 @dataclass(frozen=True)
@@ -95,6 +100,8 @@ class VehicleParams:
 
     shaft_stiffness_nm_rad: float = param(12000.0, 1.0, 1e7, "Nm/rad", "k_o")
     shaft_damping_nm_s_rad: float = param(60.0, 0.0, 1e5, "Nm s/rad", "b_o")
+    backlash_rad: float = param(0.0, 0.0, 0.2, "rad",
+                                "driveline lash referred to the output shaft twist: no torque within it")
     wheel_radius_m: float = param(0.317, 0.1, 1.0, "m")
     mass_kg: float = param(1650.0, 100.0, 1e5, "kg")
     wheel_inertia_kg_m2: float = param(3.6, 0.0, 100.0, "kg m^2", "all four wheels")
@@ -120,7 +127,7 @@ SHIFT_FINISH = 3
 class Tcu:
     """Transmission controller: shift schedule and the shift sequence of the module docstring."""
 
-    __slots__ = ("p", "gear", "target_gear", "phase", "phase_s", "since_shift_s")
+    __slots__ = ("p", "gear", "target_gear", "phase", "phase_s", "since_shift_s", "neutral")
 
     def __init__(self, params: TransmissionParams, gear: int) -> None:
         require(1 <= gear <= len(params.ratios), f"initial gear {gear} not in 1..{len(params.ratios)}")
@@ -130,6 +137,7 @@ class Tcu:
         self.phase = SHIFT_NONE
         self.phase_s = 0.0
         self.since_shift_s = params.min_gear_hold_s
+        self.neutral = False
 
     @property
     def shift_active(self) -> bool:
@@ -137,11 +145,21 @@ class Tcu:
 
     @property
     def gear_signal(self) -> int:
-        """TCU_1.GearActual: the engaged gear, 15 while shifting."""
+        """TCU_1.GearActual: the engaged gear, 15 while shifting, 0 in neutral."""
+        if self.neutral:
+            return GEAR_NEUTRAL
         return GEAR_BETWEEN if self.phase != SHIFT_NONE else self.gear
+
+    def select_neutral(self, plant) -> None:
+        """Neutral: the transmission clutch of ``plant`` open (capacity 0), no shifts from now on."""
+        self.neutral = True
+        plant.tc_capacity_nm = 0.0
+        plant.tc_locked = False
 
     def task(self, dt_s: float, vehicle_speed_kph: float, inhibit: bool, plant) -> None:
         """One TCU period; ``plant`` is a ``Plant`` (ratio and clutch capacity set here)."""
+        if self.neutral:
+            return
         p = self.p
         self.phase_s += dt_s
         self.since_shift_s += dt_s

@@ -1,7 +1,9 @@
 """The restbus: every ECU clutchd talks to, around one ``Plant``, with no I/O.
 
 ``VirtualVehicle(scenario, wire)`` owns the plant and the ECUs and runs them
-on one simulated time line:
+on one simulated time line. It is built from the vehicle of the scenario's seed
+(``variation.draw_vehicle``: the scenario itself unless it has a ``variation``
+section); ``.scenario`` is that drawn one, ``describe()`` its drawn values:
 
     step_to(t_s)     advance to t_s: every ECU task due on the way runs at its own
                      time (the plant integrated up to it first), truth is recorded
@@ -17,9 +19,11 @@ on one simulated time line:
 ECUs and what their 10 ms task does (bus.md frames, DBC signal names):
 
     EMS_1  engine ECU      engine state machine, idle/speed/torque control;
-                           EngSpeed, EngTorqueNom (= c T_e (1+e_rel) + e_abs), EngAirFlow
-    MCU_1  motor inverter  applies the HCU's torque within its limits; MotSpeed, MotTorque
-    TCU_1  transmission    shift schedule and sequence; TransInSpeed (w_c), GearActual, ShiftActive
+                           EngSpeed (+ crank ripple), EngTorqueNom (= c T_e (1+e_rel) + e_abs), EngAirFlow
+    MCU_1  motor inverter  applies the HCU's torque within its limits; MotSpeed,
+                           MotTorque (gain, drifting offset: ``sensors.py``)
+    TCU_1  transmission    shift schedule and sequence (or neutral); TransInSpeed (w_c), GearActual,
+                           ShiftActive
     ESC_1  brakes          applies the brake torque; WheelSpeed
     ECA_1  clutch actuator CCU_1 timeout -> target 0; PistonPos, PistonPress, OilTemp
     HCU_1  hybrid ctrl     scenario programme (``hcu.py``); ClutchTorqueReq, ClutchModeReq
@@ -50,12 +54,13 @@ from clutchd.bus.codec import FrameCodec, load_database
 from clutchd.bus.e2e import (COUNTER_MODULO, E2E_COUNTER_JUMP, E2E_COUNTER_REPEAT, E2E_CRC_ERROR, NO_COUNTER,
                              Protection)
 from clutchd.sim.driveline import Tcu
-from clutchd.sim.engine import RPM_PER_RAD_S, EngineEcu
+from clutchd.sim.engine import ENGINE_RUNNING, RPM_PER_RAD_S, EngineEcu
 from clutchd.sim.hcu import DriveHcu, HcuCommands, IdleSlipHcu
 from clutchd.sim.plant import Plant
 from clutchd.sim.scenario import Scenario
-from clutchd.sim.sensors import AngleSpeedNoise, EcuTiming
+from clutchd.sim.sensors import CrankRipple, DriftingOffset, EcuTiming, speed_noise
 from clutchd.sim.truth import EngagementCounter, TptmTruth, TruthLog
+from clutchd.sim.variation import describe_vehicle, draw_vehicle
 
 # Payload signals each ECU fills, in the order its task returns them (bus.md names).
 TX_SIGNALS: dict[str, tuple[str, ...]] = {
@@ -154,7 +159,7 @@ class VirtualVehicle:
     """Plant + ECUs + truth (module docstring)."""
 
     def __init__(self, scenario: Scenario, wire: Wire | None = None) -> None:
-        sc = scenario
+        sc = draw_vehicle(scenario)
         self.scenario = sc
         self.wire = wire
         seed = sc.seed
@@ -165,6 +170,8 @@ class VirtualVehicle:
         self.cmd = HcuCommands()
         if sc.kind == "idle-slip":
             self.hcu = IdleSlipHcu(sc.idle_slip)
+            if sc.idle_slip.neutral:
+                self.tcu.select_neutral(plant)
         else:
             self.hcu = DriveHcu(sc.drive, sc.plant.vehicle.mass_kg, sc.plant.vehicle.wheel_radius_m, plant)
         self.sensors = sc.sensors
@@ -183,10 +190,19 @@ class VirtualVehicle:
                 "ESC_1": self._esc_task, "ECA_1": self._eca_task, "HCU_1": self._hcu_task}
         self._rng = {name: random.Random(f"{seed}:{name}") for name in runs}
         sn = self.sensors
-        self._eng_speed_noise = AngleSpeedNoise(self._rng["EMS_1"], sn.eng_speed_rpm)
-        self._mot_speed_noise = AngleSpeedNoise(self._rng["MCU_1"], sn.mot_speed_rpm)
-        self._trans_in_speed_noise = AngleSpeedNoise(self._rng["TCU_1"], sn.trans_in_speed_rpm)
-        self._wheel_speed_noise = AngleSpeedNoise(self._rng["ESC_1"], sn.wheel_speed_rpm)
+        self._eng_speed_noise = speed_noise(sn.eng_speed_noise, sn.eng_speed_rpm, self._rng["EMS_1"],
+                                            f"{seed}:EMS_1:white")
+        self._mot_speed_noise = speed_noise(sn.mot_speed_noise, sn.mot_speed_rpm, self._rng["MCU_1"],
+                                            f"{seed}:MCU_1:white")
+        self._trans_in_speed_noise = speed_noise(sn.trans_in_speed_noise, sn.trans_in_speed_rpm,
+                                                 self._rng["TCU_1"], f"{seed}:TCU_1:white")
+        self._wheel_speed_noise = speed_noise(sn.wheel_speed_noise, sn.wheel_speed_rpm, self._rng["ESC_1"],
+                                              f"{seed}:ESC_1:white")
+        self._crank_ripple = CrankRipple(sn.crank_ripple_rpm, sn.crank_ripple_rpm_per_nm,
+                                         sc.plant.engine.firings_per_rev, plant.w_e)
+        self._mot_torque_offset = DriftingOffset(sn.mot_torque_offset_nm, sn.mot_torque_offset_drift_nm,
+                                                 sn.mot_torque_offset_period_s,
+                                                 random.Random(f"{seed}:MCU_1:offset"))
         self._tasks = [_Task(name, run, wire.tx[name] if wire else None, rb.period_s,
                              rb.timing.get(name, EcuTiming()), plant.dt_s) for name, run in runs.items()]
         self._tasks.append(_Task("truth", self._truth_task, None, TRUTH_PERIOD_S, EcuTiming(), plant.dt_s))
@@ -208,6 +224,10 @@ class VirtualVehicle:
     @property
     def done(self) -> bool:
         return self.t_s >= self.scenario.duration_s
+
+    def describe(self) -> dict[str, Any]:
+        """The drawn vehicle: its seed and every drawn value by dotted path (``variation.py``)."""
+        return describe_vehicle(self.scenario)
 
     # -- time line
     def next_event_s(self) -> float:
@@ -298,8 +318,9 @@ class VirtualVehicle:
             return None
         rng, s = self._rng["EMS_1"], self.sensors
         rpm = plant.w_e * RPM_PER_RAD_S
+        ripple = self._crank_ripple.sample(t, plant.w_e, plant.eng_torque_nm, ems.state == ENGINE_RUNNING)
         if rpm > 0.0:
-            rpm += self._eng_speed_noise.draw()
+            rpm += self._eng_speed_noise.draw() + ripple
         air = plant.params.engine.air_flow_kg_h(plant.t_ind_nm, plant.w_e) * (1.0 + rng.gauss(0.0, s.air_flow_rel))
         return (rpm, torque_nom, air)
 
@@ -311,7 +332,8 @@ class VirtualVehicle:
             return None
         rng, s = self._rng["MCU_1"], self.sensors
         return (plant.w_m * RPM_PER_RAD_S + self._mot_speed_noise.draw(),
-                motor.torque_report_gain * plant.motor_torque_nm + rng.gauss(0.0, s.mot_torque_nm))
+                motor.torque_report_gain * plant.motor_torque_nm + self._mot_torque_offset.at(t)
+                + rng.gauss(0.0, s.mot_torque_nm))
 
     def _tcu_task(self, t: float):
         plant, tcu = self.plant, self.tcu

@@ -30,6 +30,7 @@ from clutchd.params import param, require
 RPM_PER_RAD_S = 30.0 / math.pi
 PA_PER_BAR = 1e5
 S_PER_H = 3600.0
+STROKE_REVOLUTIONS = 2       # crank revolutions per four-stroke working cycle
 
 ENGINE_OFF = 0
 ENGINE_CRANKING = 1
@@ -68,6 +69,12 @@ class EngineParams:
     indicated_efficiency: float = param(0.25, 0.05, 0.6, "")
     air_fuel_ratio: float = param(14.7, 5.0, 30.0, "")
     fuel_lhv_j_kg: float = param(43e6, 1e6, 1e8, "J/kg")
+    cylinders: int = param(4, 1, 16, "", "four-stroke: cylinders/2 firings per crank revolution")
+
+    @property
+    def firings_per_rev(self) -> float:
+        """Order of the firing pulses on the crank: a four-stroke cylinder fires every 2 revolutions."""
+        return self.cylinders / STROKE_REVOLUTIONS
 
     def friction_coefficients(self) -> tuple[float, float, float]:
         """(f0, f1, f2) with T_f = f0 + f1 w + f2 w^2, w in rad/s."""

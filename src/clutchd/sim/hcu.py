@@ -9,6 +9,12 @@ torque directly (the vehicle's own network is not clutchd's business).
 ``IdleSlipHcu``: vehicle held by the brakes in 1st gear, engine idling, motor
 at rest; repeated slip engagements, each a torque ramp, a hold and a release
 (the W paper's experiments V-B/V-C: 10 engagements in ~400 s, 60 in ~1500 s).
+With ``idle_slip.neutral`` the transmission is in neutral instead (its clutch
+open, GearActual 0): nothing holds the motor but the motor itself, so the HCU
+holds it at ``motor_speed_rpm`` with the clutch request as feedforward and a PI
+on the (true) motor speed:
+
+    T_m = -T_ec_req + k_p (w_ref - w_m) + k_i integral(w_ref - w_m) dt
 
 ``DriveHcu``: a driver following a speed profile, EV launches, EV->HEV
 transitions (engine start by the belt starter, speed synchronisation above the
@@ -81,6 +87,16 @@ class IdleSlipParams:
     brake_torque_nm: float = param(3000.0, 0.0, 1e5, "Nm", "brakes hold the vehicle")
     engine_load_feedforward: float = param(1.0, 0.0, 2.0, "",
                                            "share of the clutch torque request the EMS is told as load")
+    neutral: bool = param(False, doc="transmission in neutral, the motor held at motor_speed_rpm by the HCU")
+    motor_speed_rpm: float = param(0.0, 0.0, 6000.0, "rpm", "neutral: motor speed the HCU holds")
+    # the loop J_m s^2 + k_p s + k_i with J_m = 0.07 kg m^2: natural frequency 40 rad/s, damping 0.7;
+    # gain margin ~2.5 against the ~10 ms from the HCU's sample to the MCU's torque (in the
+    # virtual vehicle it oscillates from k_p ~ 10). A torque mismatch ramping at 50 Nm/s (the
+    # request turning while the actuator lags) leaves 50/k_i = 0.45 rad/s (4 rpm) of speed error;
+    # a mismatch that collapses within the actuator's lag (the clutch releasing) ~20 rpm for a moment
+    motor_speed_kp_nm_s_rad: float = param(4.0, 0.0, 100.0, "Nm s/rad", "neutral: motor speed PI, k_p")
+    motor_speed_ki_nm_rad: float = param(110.0, 0.0, 1e4, "Nm/rad", "neutral: motor speed PI, k_i")
+    motor_integrator_nm: float = param(50.0, 0.0, 1000.0, "Nm", "neutral: integrator limit")
 
 
 class IdleSlipHcu:
@@ -98,6 +114,7 @@ class IdleSlipHcu:
             require(t0 + ru + h + rd < nxt[0], f"idle-slip: engagement at {t0} s overlaps the next one")
         self.plan = plan
         self._i = 0
+        self.motor_integrator_nm = 0.0
 
     @property
     def engagement_count(self) -> int:
@@ -113,10 +130,19 @@ class IdleSlipHcu:
             torque, mode = ramp_hold_release(t_s - t0, peak, ru, h, rd), MODE_SLIP
         cmd.clutch_torque_req_nm = torque
         cmd.clutch_mode_req = mode
-        cmd.motor_torque_nm = 0.0
+        cmd.motor_torque_nm = self._hold_motor(dt_s, plant.w_m, torque) if self.p.neutral else 0.0
         cmd.brake_torque_nm = self.p.brake_torque_nm
         cmd.shift_inhibit = True
         ems.request_speed(ems.idle_speed_rad_s, self.p.engine_load_feedforward * torque)
+
+    def _hold_motor(self, dt_s: float, w_m: float, clutch_request_nm: float) -> float:
+        """Neutral: T_m = -T_ec_req + k_p e + k_i integral(e) dt, e = w_ref - w_m (integrator clamped)."""
+        p = self.p
+        err = p.motor_speed_rpm / RPM_PER_RAD_S - w_m
+        lim = p.motor_integrator_nm
+        integrated = self.motor_integrator_nm + p.motor_speed_ki_nm_rad * err * dt_s
+        self.motor_integrator_nm = max(-lim, min(lim, integrated))
+        return -clutch_request_nm + p.motor_speed_kp_nm_s_rad * err + self.motor_integrator_nm
 
 
 @dataclass(frozen=True)

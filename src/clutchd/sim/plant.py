@@ -7,6 +7,8 @@ Bodies and couplings (method.md driveline, W1-W7 / N1-N10):
     J_c dw_c = T_c - T_o / R                      transmission input, R = i_t i_f
     J_v dw_w = T_o - T_g - T_a(w_w) - T_fw        vehicle at the wheel
     T_o      = k_o phi + b_o (w_c / R - w_w),   dphi/dt = w_c / R - w_w      (W6 / N10)
+               with a driveline lash 2 h (``vehicle.backlash_rad``, default 0): T_o = 0
+               while |phi| < h, k_o (phi - sign(phi) h) + b_o (w_c / R - w_w) in contact
     T_g      = r_w m g sin(grade),  T_a = 0.5 rho C_d A r_w^3 w_w |w_w|      (W7)
 
 Three friction couplings with stick-slip logic, each Coulomb with a capacity:
@@ -143,8 +145,8 @@ class Plant:
         # constants of the step loop, unpacked at once in advance()
         self._const = (p.dt_s, J_e, J_m, J_c, self.J_v, J_e + J_m, J_m + J_c, J_e + J_m + J_c,
                        f0, f1, f2, self.actuator.lag_factor, engine_lag_factor,
-                       v.shaft_stiffness_nm_rad, v.shaft_damping_nm_s_rad, self.grade_torque_nm,
-                       self.aero_nm_s2)
+                       v.shaft_stiffness_nm_rad, v.shaft_damping_nm_s_rad, 0.5 * v.backlash_rad,
+                       self.grade_torque_nm, self.aero_nm_s2)
 
     @property
     def t_s(self) -> float:
@@ -171,7 +173,7 @@ class Plant:
         if n <= 0:
             return
         act = self.actuator
-        (dt, J_e, J_m, J_c, J_v, J_em, J_mc, J_emc, f0, f1, f2, k_lag, k_eng, k_o, b_o, T_g,
+        (dt, J_e, J_m, J_c, J_v, J_em, J_mc, J_emc, f0, f1, f2, k_lag, k_eng, k_o, b_o, h_gap, T_g,
          c_aero) = self._const
         inv_R = 1.0 / self.ratio
         C_w = self.rolling_nm + self.brake_torque_nm
@@ -197,8 +199,14 @@ class Plant:
             T_ind += (T_ind_req - T_ind) * k_eng
             T_e = T_ind - (f0 + w_e * (f1 + f2 * w_e)) if w_e > 0.0 else T_ind
             T_eh = T_e + T_hsg
-            # output shaft (W6): T_o = k_o phi + b_o (w_c/R - w_w);  load on J_c is T_o/R
-            T_o = k_o * phi + b_o * (w_c * inv_R - w_w)
+            # output shaft (W6) with a backlash gap 2 h: in contact T_o = k_o (phi -+ h) + b_o (w_c/R - w_w),
+            # inside the gap (|phi| < h) no torque at all;  load on J_c is T_o/R
+            if phi >= h_gap:
+                T_o = k_o * (phi - h_gap) + b_o * (w_c * inv_R - w_w)
+            elif phi <= -h_gap:
+                T_o = k_o * (phi + h_gap) + b_o * (w_c * inv_R - w_w)
+            else:
+                T_o = 0.0
             T_L = T_o * inv_R
             # couplings while slipping: Coulomb at capacity (+ drag on the engine clutch)
             s_ec = w_e - w_m

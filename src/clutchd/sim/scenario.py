@@ -2,7 +2,10 @@
 
 A scenario names the hybrid controller's programme (``kind``), the true plant
 (any ``PlantParams`` field can be overridden), the engine ECU's torque error
-(``engine_ecu.torque_factor`` = c), sensor noise, frame timing and a seed.
+(``engine_ecu.torque_factor`` = c), sensor noise, frame timing, a seed and the
+spread of the vehicles drawn per seed (``variation``, ``variation.draw_vehicle``:
+vehicle N is ``scenario_with(sc, seed=N)``). Every feature that makes the
+vehicle harder than the shipped idle-slip and drive ones is off by default.
 Shipped ones live in ``clutchd/sim/scenarios/`` and are found by name
 (``load_scenario("idle-slip")``); any other argument is a path to a user's file.
 Unknown keys and out-of-range values are rejected with file, line and key path
@@ -13,14 +16,24 @@ Schema (nesting = dataclasses; see each class for units and bounds):
     name, kind (idle-slip | drive), duration_s, seed
     plant:      dt_s, engine, motor, clutch, thermal, actuator, piston,
                 transmission, vehicle, initial          (plant.PlantParams)
+                engine.cylinders (crank ripple order), vehicle.backlash_rad (driveline
+                lash at the output shaft twist, 0 = none)
     engine_ecu: idle_speed_rpm, torque_factor, map_error_*, PI gains  (engine.EngineEcuParams)
-    sensors:    noise sigmas                            (sensors.SensorParams)
+    sensors:    noise sigmas; {eng,mot,trans_in,wheel}_speed_noise: angle | white;
+                crank_ripple_rpm, crank_ripple_rpm_per_nm (EngSpeed ripple);
+                mot_torque_offset_nm, mot_torque_offset_drift_nm,
+                mot_torque_offset_period_s (MotTorque offset)   (sensors.SensorParams)
     restbus:    e2e, jitter_s, loss_probability, timing.<FRAME>.{offset_s, clock_ppm}
     truth:      nominal (f_n tables), engagement thresholds  (truth.TruthParams)
     idle_slip:  blocks.<name>.{start_s, count, interval_s, ramp_up_s, hold_s,
-                ramp_down_s, torque_nm[]}, brake_torque_nm, engine_load_feedforward
+                ramp_down_s, torque_nm[]}, brake_torque_nm, engine_load_feedforward,
+                neutral, motor_speed_rpm, motor_speed_kp_nm_s_rad, motor_speed_ki_nm_rad,
+                motor_integrator_nm                     (hcu.IdleSlipParams)
     drive:      cycle.<name>.{duration_s, speed_kph, mode}, repeat, driver and
                 transition settings; the cycle repeats until duration_s   (hcu.DriveParams)
+    variation:  inertia_rel, shaft_rel, actuator_delay_rel, actuator_lag_rel, play_rel,
+                touch_point_bar, friction_rel, mot_torque_offset_nm,
+                mot_torque_gain_rel                     (VariationParams)
 """
 
 from __future__ import annotations
@@ -40,6 +53,28 @@ from clutchd.sim.truth import TruthParams
 
 
 @dataclass(frozen=True)
+class VariationParams:
+    """Spreads of the vehicle drawn per seed (``variation.draw_vehicle``), all 0: no draw.
+
+    Each value is drawn uniformly in [nominal - spread, nominal + spread] (``*_rel``:
+    spread = nominal x that fraction) around the scenario's configured nominal, once,
+    when the ``VirtualVehicle`` is built; the truth describes the drawn vehicle.
+    Production spreads: inertias a few %, shaft stiffness and damping ~20 %, actuator
+    dead time, lag and hysteresis ~20 %, touch point ~0.1 bar, friction ~8 %.
+    """
+
+    inertia_rel: float = param(0.0, 0.0, 0.5, "", "J_e, J_m, J_c (each drawn)")
+    shaft_rel: float = param(0.0, 0.0, 0.5, "", "k_o and b_o of the output shaft (each drawn)")
+    actuator_delay_rel: float = param(0.0, 0.0, 0.5, "", "actuator.dead_time_s")
+    actuator_lag_rel: float = param(0.0, 0.0, 0.5, "", "actuator.lag_time_constant_s")
+    play_rel: float = param(0.0, 0.0, 0.5, "", "actuator.play_width_bar, the whole table by one factor")
+    touch_point_bar: float = param(0.0, 0.0, 0.5, "bar", "clutch.kiss_ref_bar")
+    friction_rel: float = param(0.0, 0.0, 0.5, "", "clutch.friction_gain_ref")
+    mot_torque_offset_nm: float = param(0.0, 0.0, 20.0, "Nm", "sensors.mot_torque_offset_nm")
+    mot_torque_gain_rel: float = param(0.0, 0.0, 0.5, "", "motor.torque_report_gain")
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str = "idle-slip"
     kind: Literal["idle-slip", "drive"] = "idle-slip"
@@ -52,6 +87,7 @@ class Scenario:
     truth: TruthParams = field(default_factory=TruthParams)
     idle_slip: IdleSlipParams = field(default_factory=IdleSlipParams)
     drive: DriveParams = field(default_factory=DriveParams)
+    variation: VariationParams = field(default_factory=VariationParams)
 
     def __post_init__(self) -> None:
         ini = self.plant.initial

@@ -56,8 +56,10 @@ class NominalFeedforward:
         return p_t
 
 
-def run_open_loop(vv: VirtualVehicle, t_end_s: float, standin: NominalFeedforward | None = None) -> None:
-    """Advance ``vv`` to ``t_end_s`` in control periods, the stand-in commanding the clutch."""
+def run_open_loop(vv: VirtualVehicle, t_end_s: float, standin: NominalFeedforward | None = None,
+                  frames: list[tuple[int, bytes, float]] | None = None) -> None:
+    """Advance ``vv`` to ``t_end_s`` in control periods, the stand-in commanding the clutch;
+    the vehicle's frames are appended to ``frames`` if given (else dropped)."""
     standin = standin or NominalFeedforward()
     period = standin.p.period_s
     k = round(vv.t_s / period)
@@ -66,4 +68,6 @@ def run_open_loop(vv: VirtualVehicle, t_end_s: float, standin: NominalFeedforwar
         t = min(k * period, t_end_s)
         vv.step_to(t)
         standin.command(vv, t)
-        vv.frames_due()
+        due = vv.frames_due()
+        if frames is not None:
+            frames.extend(due)

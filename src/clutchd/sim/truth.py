@@ -15,7 +15,9 @@ branch, p_a = p_t - h/2 (play h) [- cpm_offset when driven by current], so
     beta_touch = p_kiss - lambda_n                  the touch point alone
 
 ``beta`` is what clutchd's TPTM adaptation should converge to (it differs from
-``beta_touch`` by half the play width on the rising branch).
+``beta_touch`` by half the play width on the rising branch). g, p_kiss and h are
+the plant's own state, so with a vehicle drawn per seed (``variation.py``) the
+truth is the drawn vehicle's: its friction, touch point and play.
 
 Other truth: the clutch torque T_ec (incl. drag), lock state, engagement index
 (an engagement starts when the capacity rises above ``engage_threshold_nm``
