@@ -16,6 +16,7 @@ BENCHMARKS = [
     ("bench_replay.py", [], ["--minutes", "6"]),
     ("bench_loop.py", [], ["--seconds", "10"]),
     ("drive_seeds.py", [], ["--seeds", "1"]),
+    ("vehicles.py", [], ["--seeds", "2", "--duration", "300"]),
 ]
 
 

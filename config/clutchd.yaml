@@ -231,10 +231,10 @@ control:
     method: fused
     fused:
       eng_speed_sigma_rpm: 3.0
-      mot_speed_sigma_rpm: 0.5
+      mot_speed_sigma_rpm: 1.5
       eng_torque_sigma_nm: 2.0
       mot_torque_sigma_nm: 0.5
-      clutch_torque_walk_nm: 15.0
+      clutch_torque_walk_nm: 10.0
       eng_error_walk_nm: 0.5
       mot_bias_walk_nm: 0.05
       mot_load_walk_nm: 2000.0

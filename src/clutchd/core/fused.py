@@ -63,20 +63,25 @@ class FusedParams:
     """Noise model of the fused estimator (``control.observer.fused``).
 
     Defaults: the shipped virtual vehicle's sensors (sim/sensors.py) with a margin for crank
-    ripple, and the ECU's slow map error (a few Nm over a minute). T_ec's walk sets the
-    bandwidth: the estimate RMS during slip on the virtual vehicle (closed loop, the paper's
-    observer at 3.5 Hz beside it in the same run) is, by walk 60 / 30 / 15 / 8 / 4 Nm/sqrt(s),
-    4.18 / 2.33 / 1.56 / 1.62 / 2.33 Nm on idle-slip 200 s (paper 3.01): faster lets the speed
-    noise through, slower lags the ramps; at 15, idle-slip-long 1.57 (paper 3.04), drive 2.98
-    (paper 5.53).
+    ripple, and the ECU's slow map error (a few Nm over a minute). T_ec's walk against the
+    speed noises sets the bandwidth: faster lets the speed noise through, slower lags the
+    ramps. Swept closed loop (estimate RMS during slip, Nm; the paper's observer beside it in
+    the same run): in gear (idle-slip 200 s, paper 3.01) by walk 60 / 30 / 15 / 8 / 4 Nm/sqrt(s):
+    4.18 / 2.33 / 1.56 / 1.62 / 2.33; in neutral (idle-slip-hard 300 s, seed 1, white / angle
+    noise, paper 3.05) by (walk, sigma_m): (15, 0.5) 0.86 / 1.04, (15, 1.0) 0.65 / 0.74,
+    (10, 1.0) 0.51 / 0.56, (10, 1.5) 0.48 / 0.51 (in gear 1.53), (8, 1.5) 0.46 / 0.47 (in gear
+    1.62). Chosen (10, 1.5): w_m's sigma then holds more than the resolver's 0.5 rpm, the motor
+    side's model error too (the speed loop's torque between MCU frames). Only seed 1 was used
+    to choose; benchmarks/vehicles.py measures over the other drawn vehicles.
     """
 
     eng_speed_sigma_rpm: float = param(3.0, 0.01, 1000.0, "rpm", "w_e measurement noise, ripple included")
-    mot_speed_sigma_rpm: float = param(0.5, 0.01, 1000.0, "rpm", "w_m measurement noise")
+    mot_speed_sigma_rpm: float = param(1.5, 0.01, 1000.0, "rpm",
+                                       "w_m measurement noise, with what the motor side's model misses")
     eng_torque_sigma_nm: float = param(2.0, 0.0, 1000.0, "Nm",
                                        "white torque noise on the engine side per tick (combustion, T_e_nom)")
     mot_torque_sigma_nm: float = param(0.5, 0.0, 1000.0, "Nm", "white torque noise on the motor side per tick")
-    clutch_torque_walk_nm: float = param(15.0, 0.01, 1e5, "Nm/sqrt(s)", "T_ec's random walk")
+    clutch_torque_walk_nm: float = param(10.0, 0.01, 1e5, "Nm/sqrt(s)", "T_ec's random walk")
     eng_error_walk_nm: float = param(0.5, 0.0, 1e4, "Nm/sqrt(s)", "d_e's random walk (the map error drifts)")
     mot_bias_walk_nm: float = param(0.05, 0.0, 1e4, "Nm/sqrt(s)", "d_m's random walk in neutral")
     mot_load_walk_nm: float = param(2000.0, 0.0, 1e6, "Nm/sqrt(s)", "d_m's random walk in gear (the load)")

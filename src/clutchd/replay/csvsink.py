@@ -38,11 +38,17 @@ EXTRA_OUTPUT_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("target_current", "target_current_ma", "mA"),
     ("adapt_active", "adapt_active", "0/1"),
     ("periods", "period_count", "count"),
+    # both clutch torque estimates, whichever est_clutch_torque is (control.observer.method)
+    ("est_clutch_torque_paper", "est_clutch_torque_paper_nm", "Nm"),
+    ("est_clutch_torque_fused", "est_clutch_torque_fused_nm", "Nm"),
 )
 # An estimate is empty at a tick where an input it is computed from is missing:
-# the observer needs w_e and T_e_nom (W8-W9), the slip state needs w_e - w_m (W14).
+# the observers need w_e and T_e_nom (W8-W9; the fused one goes on without the motor side),
+# the slip state needs w_e - w_m (W14).
 OUTPUT_NEEDS: dict[str, tuple[str, ...]] = {
     "est_clutch_torque": ("eng_speed", "eng_torque_nom"),
+    "est_clutch_torque_paper": ("eng_speed", "eng_torque_nom"),
+    "est_clutch_torque_fused": ("eng_speed", "eng_torque_nom"),
     "est_eng_torque": ("eng_torque_nom",),
     "slip_engaged": ("eng_speed", "mot_speed"),
 }
