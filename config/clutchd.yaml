@@ -247,6 +247,13 @@ control:
     settle_s: 0.3
     speed_abs_max_rad_s: 1500.0
     torque_abs_max_nm: 2000.0
+  crosscheck:
+    enabled: true
+    allowed_nm: 4.0
+    allowed_rel: 0.1
+    time_constant_s: 0.3
+    confirm_s: 2.0
+    clear_s: 5.0
   slip:
     c1_bar: 0.3
     c2_bar: 9.0

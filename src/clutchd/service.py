@@ -27,7 +27,8 @@ another node on clutchd's own IDs (two controllers on one bus) silences clutchd
 for ``foreign_sender_hold_s`` after the last one. Every fault is counted, shown
 in STATUS and raises a bit of ``CCU_2.FaultFlags`` for ``fault_flag_hold_s``:
 bit 0 bus (link errors, error frames, reopening, another sender), bit 1 input
-or timing (rejected or lost frames, clamped requests, late ticks). The watchdog
+or timing (rejected or lost frames, clamped requests, late ticks, and the engine
+torque contradicted by the motor side: core/crosscheck.py). The watchdog
 is fed only after ``healthy_after_ticks`` on-time ticks in a row and while the
 bus has not been out longer than ``watchdog_bus_grace_s``.
 """
@@ -152,11 +153,12 @@ class FaultFlags:
         self._bus_until_s = -math.inf
         self._data_until_s = -math.inf
 
-    def update(self, t_s: float, bus_events: int, bus_degraded: bool, data_events: int) -> int:
+    def update(self, t_s: float, bus_events: int, bus_degraded: bool, data_events: int,
+               data_degraded: bool) -> int:
         if bus_events != self._bus_events or bus_degraded:
             self._bus_events = bus_events
             self._bus_until_s = t_s + self._hold_s
-        if data_events != self._data_events:
+        if data_events != self._data_events or data_degraded:
             self._data_events = data_events
             self._data_until_s = t_s + self._hold_s
         return ((FAULT_FLAG_BUS if t_s < self._bus_until_s else 0)
@@ -232,7 +234,7 @@ class Service:
         out.fault_flags = self.fault_flags.update(
             t_s, link.fault_events() + parser.foreign_sender, link.state != LINK_UP or silent,
             parser.rejected + parser.counter_jumps + parser.request_abs + parser.request_rate
-            + self.stats.skipped)
+            + self.stats.skipped, out.estimates_disagree)
         # 4. publish
         sent_all = self._command_delivered = self._send(self.pipeline.packer.pack_fast(out), silent)
         if k % self.cfg.loop.ccu3_every == 0:
@@ -299,6 +301,7 @@ class Service:
                 f"rejected={parser.rejected} counter_jumps={parser.counter_jumps} "
                 f"clamped={parser.request_abs + parser.request_rate} "
                 f"implausible={self.controller.adaptation.implausible} "
+                f"disagree={self.controller.crosscheck.episodes} "
                 f"late_ticks={self.counters.late_ticks} fault_flags={flags}")
 
     # -- persistence ------------------------------------------------------------------------

@@ -8,6 +8,8 @@ learned map good enough to track.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
 from clutchd import config as config_mod
@@ -42,3 +44,47 @@ def test_drawn_vehicle_fused_estimate_and_learning(noise, seed, changes):
     assert fused <= 0.5 * paper
     assert track <= TRACK_LAST_MAX_NM
     assert abs(alpha) <= ALPHA_REL_TOL and abs(beta) <= BETA_TOL_BAR
+
+
+def tracking_windows(a) -> list[float]:
+    """Tracking RMS over each window of three engagements: 1-3, 4-6, ..."""
+    n = metrics.engagements(a)
+    return [metrics.tracking_rms_nm(a, range(k, k + 3)) for k in range(1, n - 1, 3)]
+
+
+def run(seed: int, c: float, method: str = "fused", learn: bool = True):
+    sc = scenario_with(load_scenario("idle-slip-hard"), duration_s=DURATION_S, seed=seed,
+                       **{"engine_ecu.torque_factor": c})
+    cfg = config_mod.Config()
+    ctl = cfg.control
+    cfg = replace(cfg, control=replace(ctl, observer=replace(ctl.observer, method=method),
+                                       tptm=replace(ctl.tptm, learn=learn)))
+    services = []
+    a = metrics.align(hil.closed_loop(sc, cfg, on_service=services.append))
+    return a, services[-1].controller.crosscheck
+
+
+@pytest.fixture(scope="module")
+def nominal_windows():
+    """The nominal map's tracking (nothing learned: the feedforward does not use the engine torque)."""
+    return tracking_windows(run(1, 1.0, learn=False)[0])
+
+
+@pytest.mark.parametrize("c", [1.5, 0.7])
+def test_a_wrong_engine_torque_map_never_makes_learning_worse_than_the_nominal_map(c, nominal_windows):
+    """Issue 20: with the engine ECU's torque c times the truth and nothing to learn l from at
+    idle, the fused estimate leans on the motor side and learns the right map; with the paper's
+    engine-side observer in use, the cross-check holds the learning it would have done on the
+    wrong estimate, and the tracking stays within 10 % of the nominal map's in every window."""
+    a, crosscheck = run(1, c)
+    fused = tracking_windows(a)
+    print(f"\nc = {c}: tracking by three engagements, nothing learned {[round(x, 2) for x in nominal_windows]}, "
+          f"fused {[round(x, 2) for x in fused]}", end="")
+    assert all(x <= y for x, y in zip(fused, nominal_windows))
+    assert max(fused[1:]) <= TRACK_LAST_MAX_NM
+    a, crosscheck = run(1, c, method="paper")
+    paper = tracking_windows(a)
+    print(f", paper observer with the cross-check {[round(x, 2) for x in paper]} "
+          f"({crosscheck.episodes} episode(s))")
+    assert crosscheck.episodes >= 1 and crosscheck.disagree
+    assert all(x <= 1.1 * y for x, y in zip(paper, nominal_windows))

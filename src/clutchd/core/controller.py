@@ -7,7 +7,8 @@
                    from both inertias (fused.py); ``ObserverParams.method`` says which is used,
                    the other is reported beside it
     5. detection   slip-engagement conditions and events (W14-W16, slip.py) on T_ec_hat
-                   less the pack's drag
+                   less the pack's drag; the engine side checked against the motor side
+                   (crosscheck.py) where both see the clutch
     6. adaptation  actuator/observer-aligned TPTM adapters (W17-W36, tptm.py), on those
                    samples less the map's zero (tptm.OpenClutchZero, learned while released)
     7. feedforward p_t and c_t from the torque request less the drag (W37-W39 corrected,
@@ -40,6 +41,7 @@ import math
 from dataclasses import dataclass
 
 from clutchd.core.discretize import ticks_covering
+from clutchd.core.crosscheck import CrossCheck, CrossCheckParams
 from clutchd.core.feedforward import Feedforward, FallbackParams, FeedforwardParams
 from clutchd.core.gate import GateParams
 from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
@@ -60,6 +62,7 @@ class ControllerParams:
     """Every parameter of the control core, one section per piece."""
 
     observer: ObserverParams = ObserverParams()
+    crosscheck: CrossCheckParams = CrossCheckParams()
     slip: SlipParams = SlipParams()
     tptm: TptmParams = TptmParams()
     pack_thermal: PackThermalParams = PackThermalParams()
@@ -80,7 +83,7 @@ class ControllerParams:
 class Controller:
     """The functional core: ``step(inp) -> out`` once per tick of ``dt_s``."""
 
-    __slots__ = ("params", "dt_s", "netorque", "observer", "fused", "_use_fused", "_gear_neutral", "detector", "zero", "pack", "adaptation", "feedforward",
+    __slots__ = ("params", "dt_s", "netorque", "observer", "fused", "_use_fused", "crosscheck", "detector", "zero", "pack", "adaptation", "feedforward",
                  "out", "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
                  "_p_applied_max", "_oil_min", "_oil_max", "_holdoff_ticks", "_since_delivered", "_from_release",
                  "_applied_seen", "_drag_nm_s_rad", "_drag_nm")
@@ -103,6 +106,7 @@ class Controller:
         self._use_fused = obs.method == "fused"
         fused, coeffs = self.fused, self.observer.coeffs
         make_filter = (lambda: FusedResponse(fused)) if self._use_fused else (lambda: ObserverFilter(coeffs))
+        self.crosscheck = CrossCheck(params.crosscheck, coeffs, dt_s)
         self.detector = SlipDetector(params.slip, dt_s, state.engagements)
         self.zero = OpenClutchZero(params.tptm, dt_s)
         self.pack = PackTemperature(params.pack_thermal, params.tptm.temp_ref_degc, dt_s)
@@ -200,6 +204,12 @@ class Controller:
             self._drag_nm = abs(drag_nm)
             data_ok = detector.step(p_applied, slip_rad_s, t_ec_hat - drag_nm, settled)
             self._from_release = commanded and (self._from_release or detector.released)
+            # the engine side against the motor side where both see the clutch (crosscheck.py);
+            # while they disagree, no sample whose estimate leans on the engine side is learned
+            fused = self.fused
+            both_sides = fused.both_sides and fused.settled and observer.settled and detector.engaged
+            doubt = self.crosscheck.step(t_ec_paper, t_ec_fused, both_sides)
+            data_ok = data_ok and not (doubt and not (self._use_fused and fused.both_sides))
             # 6. adaptation (W17-W36): close the finished engagement first (W27-W28), then this tick's data
             if detector.ended:
                 adaptation.end_engagement()
@@ -244,6 +254,7 @@ class Controller:
         out.parallel_shift_bar = adaptation.beta
         out.torque_constant = self._l_used
         out.estimation_frozen = frozen
+        out.estimates_disagree = self.crosscheck.disagree
         out.period_count = self.netorque.n_periods
 
     def learned_state(self) -> LearnedState:

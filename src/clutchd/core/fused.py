@@ -200,7 +200,8 @@ class FusedEstimator:
 
     __slots__ = ("model", "w_e", "w_m", "t_ec", "d_e", "d_m", "gain", "settled", "_gains", "coefficients",
                  "_running_rad_s", "_open_ticks", "_open_settle_ticks", "_gap_ticks", "_reinit_ticks",
-                 "_settle_ticks", "_since_start", "_initialised", "_motor_seen", "motor_ok", "_speed_max", "_torque_max")
+                 "_settle_ticks", "_since_start", "_initialised", "_motor_seen", "motor_ok", "both_sides",
+                 "_speed_max", "_torque_max")
 
     def __init__(self, model: FusedModel, reinit_after_s: float, settle_s: float, speed_abs_max_rad_s: float,
                  torque_abs_max_nm: float) -> None:
@@ -225,6 +226,7 @@ class FusedEstimator:
         self._initialised = False
         self._motor_seen = False
         self.motor_ok = False            # this tick used the motor side
+        self.both_sides = False          # this tick's T_ec came from both sides (slipping in neutral)
 
     def step(self, u_e: float, t_m: float, w_e: float, w_m: float, drag_nm: float, open_request: bool,
              neutral: bool, valid: bool) -> float:
@@ -238,7 +240,7 @@ class FusedEstimator:
         if not (valid and abs(w_e) <= smax and abs(u_e) <= tmax and abs(drag_nm) <= tmax):
             self._gap_ticks += 1
             self._open_ticks = 0
-            self.settled = False
+            self.settled = self.both_sides = False
             return self.t_ec
         motor_ok = abs(w_m) <= smax and abs(t_m) <= tmax
         if not self._initialised or self._gap_ticks > self._reinit_ticks:
@@ -254,6 +256,7 @@ class FusedEstimator:
         self._motor_seen = self.motor_ok = motor_ok
         self._open_ticks = self._open_ticks + 1 if open_request else 0
         open_clutch = self._open_ticks > self._open_settle_ticks
+        self.both_sides = neutral and motor_ok and not open_clutch
         g = self.gain = self._gains[(MODE_OPEN if open_clutch else 0)
                                     | (MODE_NEUTRAL if neutral and motor_ok else 0)
                                     | (MODE_RUNNING if w_e > self._running_rad_s else 0)]

@@ -102,6 +102,7 @@ class TickOutputs:
     parallel_shift_bar: float = 0.0       # beta_hat (CCU_3.ParallelShift)
     torque_constant: float = 1.0          # l_hat as used by the observer (CCU_3.TorqueConstant)
     estimation_frozen: bool = True        # measurements invalid: estimation/adaptation held
+    estimates_disagree: bool = False      # the engine side contradicts the motor side (crosscheck.py)
     period_count: int = 0                 # accepted net-torque application periods
     fault_flags: int = 0                  # CCU_2.FaultFlags, set by the shell (service.py), not the core
 
