@@ -48,8 +48,13 @@ EXPERIMENTS = (
                "idle-slip-long", learn=False),
     Experiment("drive, c = 0.7", "drive-c0.7", "drive", torque_factor=0.7),
     Experiment("drive, c = 1.5", "drive-c1.5", "drive", torque_factor=1.5),
+    # a wrong engine torque map at idle, where no net-torque period can correct l (issue 20)
+    Experiment("idle-slip-hard 400 s, c = 1.5, nothing learned", "idle-slip-hard-400s-c1.5-nothing-learned",
+               "idle-slip-hard", torque_factor=1.5, duration_s=400.0, learn=False),
+    Experiment("idle-slip-hard 400 s, c = 1.5", "idle-slip-hard-400s-c1.5", "idle-slip-hard", torque_factor=1.5,
+               duration_s=400.0),
 )
-QUICK_DURATION_S = {"idle-slip": 120.0, "idle-slip-long": 240.0, "drive": 240.0}
+QUICK_DURATION_S = {"idle-slip": 120.0, "idle-slip-long": 240.0, "drive": 240.0, "idle-slip-hard": 120.0}
 
 _simulated_s = None  # in a worker: shared with the others, each experiment's simulated time so far
 
@@ -92,6 +97,8 @@ def run_experiment(i: int, exp: Experiment, config_path: str | None, out_dir: st
         fig["alpha_err"], fig["beta_err"] = metrics.learned_error(a, k)
     if n_eng >= 32:
         fig["track_converged"] = metrics.tracking_rms_nm(a, range(30, 33))
+    if n_eng >= 3:
+        fig["track_last"] = metrics.tracking_rms_nm(a, range(n_eng - 2, n_eng + 1))
     path = Path(out_dir) / f"{exp.file}.csv"
     _write_csv(path, a)
     fig["csv"] = str(path)
@@ -164,6 +171,9 @@ def table(figs: list[dict]) -> str:
          _fmt(g(ind, "alpha_err"), "+.2%"), _fmt(g(rls, "alpha_err"), "+.2%")),
         ("parallel shift beta, final error, bar", "-",
          _fmt(g(ind, "beta_err"), "+.3f"), _fmt(g(rls, "beta_err"), "+.3f")),
+        ("tracking RMS, last 3 engagements, neutral idle slip, c = 1.5: nothing learned / learned, Nm", "-",
+         f'{_fmt(g("idle-slip-hard 400 s, c = 1.5, nothing learned", "track_last"))} / '
+         f'{_fmt(g("idle-slip-hard 400 s, c = 1.5", "track_last"))}', "-"),
         ("torque constant, c = 0.7 (truth 1.429)", PAPER["l_c07"],
          _fmt(g("drive, c = 0.7", "l_final"), ".3f"), "-"),
         ("torque constant, c = 1.5 (truth 0.667)", PAPER["l_c15"],

@@ -16,7 +16,8 @@ import pytest
 from clutchd import demo
 
 READABLE = ["idle-slip-400s-independent", "idle-slip-1500s-independent", "idle-slip-1500s-rls",
-            "idle-slip-1500s-nothing-learned", "drive-c0.7", "drive-c1.5"]
+            "idle-slip-1500s-nothing-learned", "drive-c0.7", "drive-c1.5",
+            "idle-slip-hard-400s-c1.5-nothing-learned", "idle-slip-hard-400s-c1.5"]
 SUFFIXES = [".csv", ".png"] if importlib.util.find_spec("matplotlib") else [".csv"]
 
 
@@ -46,5 +47,6 @@ def test_demo_writes_readable_file_names_lists_them_last_and_keeps_off_stderr(tm
 def test_demo_progress_bar_on_a_terminal(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "stderr", _Terminal())
     _run_quick(tmp_path, monkeypatch)
-    # tqdm's last redraw: all the simulated time, six experiments of 2 s
-    assert "simulated: 100%" in sys.stderr.getvalue() and " 12/12 " in sys.stderr.getvalue()
+    # tqdm's last redraw: all the simulated time, every experiment 2 s
+    total = 2 * len(demo.EXPERIMENTS)
+    assert "simulated: 100%" in sys.stderr.getvalue() and f" {total}/{total} " in sys.stderr.getvalue()
