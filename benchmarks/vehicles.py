@@ -13,9 +13,14 @@ observer computed beside it in the same run: the estimate RMS during slip of bot
 over the last three engagements, and the learned alpha / beta against the truth after
 engagement 10 (worst over the rest of the run).
 
+Then ``drive-hard`` (600 s on the same drawn vehicles, in gear: engine starts while driving)
+at c = 1.0: both estimates' RMS during slip and while locked, and the learned alpha / beta at
+the end of the drive.
+
 Run: python benchmarks/vehicles.py [--seeds N] [--duration S] [--jobs J]
 Goals (issue 15): fused RMS <= 1.0 Nm median and <= 1.5 Nm worst (white, angle); with the gain
-error <= 1.5 Nm median and never worse than the paper observer on the same vehicle.
+error <= 1.5 Nm median and never worse than the paper observer on the same vehicle; drive:
+alpha within 3 % and beta within 0.05 bar at the end, every vehicle (the estimates reported).
 """
 
 from __future__ import annotations
@@ -33,6 +38,8 @@ CASES = {
 MEDIAN_GOAL_NM = {"white": 1.0, "angle": 1.0, "white + gain": 1.5}
 WORST_GOAL_NM = {"white": 1.5, "angle": 1.5}
 AFTER_ENGAGEMENT = 10
+DRIVE_S = 600.0
+ALPHA_GOAL, BETA_GOAL_BAR = 0.03, 0.05
 
 
 def run(case: str, seed: int, duration_s: float) -> dict:
@@ -55,6 +62,19 @@ def run(case: str, seed: int, duration_s: float) -> dict:
     return fig
 
 
+def drive(seed: int) -> dict:
+    from clutchd import config as config_mod
+    from clutchd import hil, metrics
+    from clutchd.sim.scenario import load_scenario, scenario_with
+
+    sc = scenario_with(load_scenario("drive-hard"), duration_s=DRIVE_S, seed=seed)
+    a = metrics.align(hil.closed_loop(sc, config_mod.Config()))
+    alpha, beta = metrics.learned_error(a, len(a.t_s) - 1)
+    return {"seed": seed, "alpha": alpha, "beta": beta,
+            **{f"{name}_{phase}": metrics.estimate_rms_nm(a, estimate=f"est_{name}_nm", locked=phase == "lock")
+               for name in ("fused", "paper") for phase in ("slip", "lock")}}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
@@ -62,8 +82,10 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args()
     runs = [(case, seed) for case in CASES for seed in range(1, args.seeds + 1)]
+    seeds = range(1, args.seeds + 1)
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         figs = list(pool.map(run, *zip(*runs), [args.duration] * len(runs)))
+        drives = list(pool.map(drive, seeds))
     print(f"idle-slip-hard, {args.duration:.0f} s, {args.seeds} drawn vehicles per case; estimate RMS during "
           f"slip (Nm), tracking over the last three engagements (Nm), worst |alpha| / |beta| error after "
           f"engagement {AFTER_ENGAGEMENT}")
@@ -88,6 +110,18 @@ def main() -> int:
             ok = value <= goal
             missed += not ok
             print(f"{name:<52} {value:9.2f} {'<= ' + format(goal, '.1f'):>9}  {'ok' if ok else 'MISSED'}")
+    print()
+    print(f"drive-hard, {DRIVE_S:.0f} s, c = 1.0: estimate RMS (Nm) during slip / while locked, learned values at the end")
+    print(f"{'seed':>4} {'fused slip':>10} {'paper slip':>10} {'fused lock':>10} {'paper lock':>10} {'alpha':>7} {'beta':>7}")
+    for d in drives:
+        print(f"{d['seed']:>4} {d['fused_slip']:10.2f} {d['paper_slip']:10.2f} {d['fused_lock']:10.2f} "
+              f"{d['paper_lock']:10.2f} {100 * d['alpha']:+6.2f}% {d['beta']:+7.3f}")
+    for name, value, goal in (("drive: worst |alpha error| at the end", max(abs(d["alpha"]) for d in drives), ALPHA_GOAL),
+                              ("drive: worst |beta error| at the end, bar", max(abs(d["beta"]) for d in drives),
+                               BETA_GOAL_BAR)):
+        ok = value <= goal
+        missed += not ok
+        print(f"{name:<52} {value:9.3f} {'<= ' + format(goal, '.2f'):>9}  {'ok' if ok else 'MISSED'}")
     return 1 if missed else 0
 
 

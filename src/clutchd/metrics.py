@@ -73,9 +73,11 @@ def slipping(a: Aligned) -> np.ndarray:
 
 
 def estimate_rms_nm(a: Aligned, t_from_s: float = 0.0, t_to_s: float = np.inf,
-                    estimate: str = "est_nm") -> float:
-    """RMS error during slip of ``estimate``: the one used, ``est_paper_nm`` or ``est_fused_nm``."""
-    m = slipping(a) & (a.t_s >= t_from_s) & (a.t_s < t_to_s)
+                    estimate: str = "est_nm", locked: bool = False) -> float:
+    """RMS error of ``estimate`` (the one used, ``est_paper_nm`` or ``est_fused_nm``) during slip,
+    or with ``locked`` while the clutch is locked."""
+    phase = a.locked > 0.5 if locked else slipping(a)
+    m = phase & (a.t_s >= t_from_s) & (a.t_s < t_to_s)
     return _rms(getattr(a, estimate)[m] - a.true_nm[m])
 
 
