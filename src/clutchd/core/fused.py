@@ -72,7 +72,9 @@ class FusedParams:
     (10, 1.0) 0.51 / 0.56, (10, 1.5) 0.48 / 0.51 (in gear 1.53), (8, 1.5) 0.46 / 0.47 (in gear
     1.62). Chosen (10, 1.5): w_m's sigma then holds more than the resolver's 0.5 rpm, the motor
     side's model error too (the speed loop's torque between MCU frames). Only seed 1 was used
-    to choose; benchmarks/vehicles.py measures over the other drawn vehicles.
+    to choose; benchmarks/vehicles.py measures over drawn vehicles (seeds 1-10, 1500 s): white
+    noise 0.50-0.51 Nm, angle 0.53-0.54, with the MCU's gain error 0.57-1.08 (the paper's
+    observer on the same runs 3.00-3.11).
     """
 
     eng_speed_sigma_rpm: float = param(3.0, 0.01, 1000.0, "rpm", "w_e measurement noise, ripple included")
