@@ -81,10 +81,14 @@ def _schedule_of_run(soak, run_no: int):
 #   and how much one of them moves beta depends on where the run's history left the map (on the
 #   earlier virtual vehicle one at 334 s moved it 0.09 bar in the faulted run, 0.002 in the
 #   clean, no fault within 15 s; now beta ends -0.63 vs -0.47 bar): beta is not compared,
-#   alpha within 6 %, l within 0.03.
+#   alpha within 6 %, l within 0.05. The faults also discard periods that the clean run keeps
+#   (with the fused estimate in use: the one at 51.2 s, l_k 1.33, spoiled by the dead bus at
+#   51.18-51.23 s), and one period's l_k scatters 0.82-1.33 in both runs: l 0.940 vs 0.973 from
+#   20 against 22 periods, all accepted ones outside the dead-bus windows. A taught period moves
+#   l by mu (l_k - l) in one step: the 2.4 of run 137 by 0.4.
 FAULT_RUNS = [  # run, the fault in it that taught, alpha rel. tol., beta tol. (bar), l tol.
     (137, ("enobufs", 61.1, 62.0), 0.03, 0.03, 0.0),
-    (40, ("dead", 281.3, 284.2), 0.06, None, 0.03),
+    (40, ("dead", 281.3, 284.2), 0.06, None, 0.05),
 ]
 
 
