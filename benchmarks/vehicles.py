@@ -111,14 +111,16 @@ def main() -> int:
             missed += not ok
             print(f"{name:<52} {value:9.2f} {'<= ' + format(goal, '.1f'):>9}  {'ok' if ok else 'MISSED'}")
     print()
-    print(f"drive-hard, {DRIVE_S:.0f} s, c = 1.0: estimate RMS (Nm) during slip / while locked, learned values at the end")
-    print(f"{'seed':>4} {'fused slip':>10} {'paper slip':>10} {'fused lock':>10} {'paper lock':>10} {'alpha':>7} {'beta':>7}")
+    print(f"drive-hard, {DRIVE_S:.0f} s, c = 1.0: estimate RMS (Nm) during slip / while locked, "
+          f"learned values at the end")
+    print(f"{'seed':>4} {'fused slip':>10} {'paper slip':>10} {'fused lock':>10} {'paper lock':>10} "
+          f"{'alpha':>7} {'beta':>7}")
     for d in drives:
         print(f"{d['seed']:>4} {d['fused_slip']:10.2f} {d['paper_slip']:10.2f} {d['fused_lock']:10.2f} "
               f"{d['paper_lock']:10.2f} {100 * d['alpha']:+6.2f}% {d['beta']:+7.3f}")
-    for name, value, goal in (("drive: worst |alpha error| at the end", max(abs(d["alpha"]) for d in drives), ALPHA_GOAL),
-                              ("drive: worst |beta error| at the end, bar", max(abs(d["beta"]) for d in drives),
-                               BETA_GOAL_BAR)):
+    worst_alpha, worst_beta = max(abs(d["alpha"]) for d in drives), max(abs(d["beta"]) for d in drives)
+    for name, value, goal in (("drive: worst |alpha error| at the end", worst_alpha, ALPHA_GOAL),
+                              ("drive: worst |beta error| at the end, bar", worst_beta, BETA_GOAL_BAR)):
         ok = value <= goal
         missed += not ok
         print(f"{name:<52} {value:9.3f} {'<= ' + format(goal, '.2f'):>9}  {'ok' if ok else 'MISSED'}")

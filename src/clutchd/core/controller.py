@@ -40,19 +40,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from clutchd.core.discretize import ticks_covering
 from clutchd.core.crosscheck import CrossCheck, CrossCheckParams
+from clutchd.core.discretize import ticks_covering
 from clutchd.core.feedforward import Feedforward, FallbackParams, FeedforwardParams
+from clutchd.core.fused import FusedEstimator, FusedModel, FusedResponse
 from clutchd.core.gate import GateParams
 from clutchd.core.learned import LEARNED_STATE_VERSION, LearnedState, config_key
 from clutchd.core.netorque import DrivelineParams, NetTorqueEstimator, NetTorqueParams
-from clutchd.core.fused import FusedEstimator, FusedModel, FusedResponse
 from clutchd.core.observer import ClutchTorqueObserver, ObserverFilter, ObserverParams
 from clutchd.core.packtemp import PackTemperature, PackThermalParams
-from clutchd.params import require
 from clutchd.core.slip import SlipDetector, SlipParams
 from clutchd.core.tptm import MonotoneMap, OpenClutchZero, TptmAdaptation, TptmParams
 from clutchd.core.types import GEAR_NEUTRAL, MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs, TickOutputs
+from clutchd.params import require
 
 ENGAGEMENT_COUNT_WRAP = 65536     # CCU_2.EngagementCount is 16 bits and wraps
 
@@ -83,8 +83,8 @@ class ControllerParams:
 class Controller:
     """The functional core: ``step(inp) -> out`` once per tick of ``dt_s``."""
 
-    __slots__ = ("params", "dt_s", "netorque", "observer", "fused", "_use_fused", "crosscheck", "detector", "zero", "pack", "adaptation", "feedforward",
-                 "out", "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
+    __slots__ = ("params", "dt_s", "netorque", "observer", "fused", "_use_fused", "crosscheck", "detector", "zero",
+                 "pack", "adaptation", "feedforward", "out", "_config_key", "_l_min", "_l_max", "_torque_req_max", "_l_used", "_est_eng_torque",
                  "_p_applied_max", "_oil_min", "_oil_max", "_holdoff_ticks", "_since_delivered", "_from_release",
                  "_applied_seen", "_drag_nm_s_rad", "_drag_nm")
 
