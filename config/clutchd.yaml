@@ -383,7 +383,9 @@ control:
     pressure_bar: 0.0
     rate_bar_s: 5.0
   netorque:
-    period: period1
+    periods:
+    - period1
+    - windows
     L1_mm: 5.6
     L2_mm: 7.1
     period1_max_s: 3.0
@@ -397,13 +399,24 @@ control:
     nu_nm2: 100.0
     l_min: 0.5
     l_max: 2.0
-    ratio_gate: 2.0
+    l_gate_width: 2.0
     avg_periods: 20
     outlier_rel: 0.75
     outlier_min_periods: 10
     outlier_max_in_row: 5
     observer_uses: averaged
+    period_l_sd_rel: 0.08
     w_m_weight: 0.0
+    win_eng_speed_min_rad_s: 62.8
+    win_press_max_bar: 0.5
+    win_max_s: 3.0
+    win_min_samples: 30
+    win_spread_min_nm: 3.0
+    win_intercept_max_nm: 30.0
+    win_lag_max_s: 0.05
+    win_l_sd_min: 0.01
+    win_forgetting: 0.98
+    win_info_max: 1000000.0
     deriv_filter_hz: 5.0
     filter_settle_s: 0.3
     speed_abs_max_rad_s: 1500.0

@@ -289,6 +289,9 @@ class Service:
         mode = _MODE_NAMES.get(self.last_outputs.ctrl_mode if self.last_outputs else CTRL_FALLBACK)
         link, parser = self.link, self.parser
         flags = self.last_outputs.fault_flags if self.last_outputs else 0
+        # net-torque periods per kind: accepted/closed since start
+        net = self.controller.netorque
+        kinds = "".join(f"{kind}={n}/{n + sum(net.n_discarded[kind].values())} " for kind, n in net.n_accepted.items())
         return (f"ticks={s['ticks']} skipped={s['skipped']} late_p99={s['p99_ms']:.2f}ms "
                 f"late_max={s['max_ms']:.2f}ms mode={mode} "
                 f"inputs={'valid' if self.inputs.measurements_valid else 'INVALID'} "
@@ -301,7 +304,7 @@ class Service:
                 f"rejected={parser.rejected} counter_jumps={parser.counter_jumps} "
                 f"clamped={parser.request_abs + parser.request_rate} "
                 f"implausible={self.controller.adaptation.implausible} "
-                f"disagree={self.controller.crosscheck.episodes} "
+                f"disagree={self.controller.crosscheck.episodes} {kinds}"
                 f"late_ticks={self.counters.late_ticks} fault_flags={flags}")
 
     # -- persistence ------------------------------------------------------------------------

@@ -60,11 +60,38 @@ def test_a_learned_state_round_trips():
     (learned_dict(l_avg=-math.inf), "l_avg"),
     (learned_dict(engagements=-1), "engagements"),
     (learned_dict(n_periods=2.5), "n_periods"),
+    (learned_dict(version=0), "version 0 is not"),
+    ({k: v for k, v in learned_dict().items() if k != "l_win"}, "l_win"),
+    (learned_dict(l_win=PARAMS.netorque.l_max + 0.1), "l_win"),
+    (learned_dict(info_win=-1.0), "info_win"),
+    (learned_dict(info_win=PARAMS.netorque.win_info_max * 2), "info_win"),
+    (learned_dict(info_win=math.inf), "info_win"),
+    (learned_dict(n_windows=-1), "n_windows"),
 ])
 def test_corrupt_mismatched_or_out_of_bounds_state_gives_nominal_and_a_reason(d, reason):
     state, problem = LearnedState.from_dict(d, PARAMS)
     assert state == LearnedState.nominal(PARAMS)
     assert problem is not None and reason in problem and "\n" not in problem
+
+
+def test_a_version_1_file_keeps_what_the_clutch_learned_with_no_window_learned():
+    d = {k: v for k, v in learned_dict(version=1, alpha=1.1, l_hat=1.2, l_avg=1.2).items()
+         if k not in ("l_win", "info_win", "n_windows")}
+    state, problem = LearnedState.from_dict(d, PARAMS)
+    assert problem is None
+    assert (state.alpha, state.l_hat, state.l_avg) == (1.1, 1.2, 1.2)
+    assert (state.l_win, state.info_win, state.n_windows) == (1.0, 0.0, 0)
+    assert state.version == LEARNED_STATE_VERSION
+
+
+def test_the_windows_torque_constant_round_trips():
+    d = learned_dict(l_win=1.37, info_win=2.5e4, n_windows=12)
+    state, problem = LearnedState.from_dict(json.loads(json.dumps(d)), PARAMS)
+    assert problem is None
+    assert (state.l_win, state.info_win, state.n_windows) == (1.37, 2.5e4, 12)
+    assert state.to_dict() == d
+    nominal = LearnedState.nominal(PARAMS)
+    assert (nominal.l_win, nominal.info_win, nominal.n_windows) == (1.0, 0.0, 0)
 
 
 def test_config_key_follows_maps_and_bounds():

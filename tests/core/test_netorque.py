@@ -22,12 +22,15 @@ torque constant to learn is l = 1/c.
 from __future__ import annotations
 
 import math
+import json
 from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
 import pytest
 
+from clutchd.core.controller import ControllerParams
+from clutchd.core.learned import LearnedState
 from clutchd.core.netorque import (
     DISCARD_REASONS,
     DrivelineParams,
@@ -36,7 +39,7 @@ from clutchd.core.netorque import (
     NetTorqueParams,
     PeriodRecord,
 )
-from clutchd.core.types import TickInputs
+from clutchd.core.types import MODE_REQ_LOCK, MODE_REQ_OPEN, MODE_REQ_SLIP, TickInputs
 
 RPM = 2.0 * math.pi / 60.0
 G_M_S2 = 9.81
@@ -70,8 +73,8 @@ N_CYCLES = 10                                  # 20 period-1 periods, 10 period-
 
 # Synthetic piston geometry: the period-1 window ends 0.5 mm past the touch point, while
 # the engine is still slipping hard, so the inertia terms of N7 decide the result.
-PARAMS_P1 = NetTorqueParams(period="period1", L1_mm=0.5, L2_mm=6.0)
-PARAMS_P2 = NetTorqueParams(period="period2")
+PARAMS_P1 = NetTorqueParams(periods=("period1",), L1_mm=0.5, L2_mm=6.0)
+PARAMS_P2 = NetTorqueParams(periods=("period2",))
 DRIVELINE = DrivelineParams()
 
 
@@ -364,12 +367,69 @@ def test_a_noisy_transmission_input_sensor_is_outweighed_by_the_motor_resolver()
 
 
 def test_both_periods_together_feed_one_torque_constant():
-    params = NetTorqueParams(period="both", L1_mm=0.5, L2_mm=6.0)
+    params = NetTorqueParams(periods=("period1", "period2"), L1_mm=0.5, L2_mm=6.0)
     est, history = run(params, measure(simulate(0.7)))
     kinds = [r.kind for r, _, _ in history if r.accepted]
     assert kinds.count("period1") == 20 and kinds.count("period2") == 10
     assert est.n_periods == 30
     assert abs(est.l_hat - 1.0 / 0.7) < 0.03
+
+
+def test_period1_without_rectification_is_unbiased_where_the_speed_noise_is_white():
+    """N15 as printed rectifies (|dT_e_back|): with white noise on the transmission input
+    speed, N10's twist integral random-walks, and on small torque changes the rectified l_k
+    is biased upward; the signed form is not (module doc). The engine takes over 16.7 Nm from
+    the motor and gives it back (dT_e_nom 25 Nm at c = 1.5): no true change of the torque at
+    the wheel, only the white noise in dT_e_back. The outlier gate and the average's horizon
+    are out of the way (and l_min lowered) so that every period counts the same."""
+    c, dT_true_nm, sigma_w_t = 1.5, 25.0 / 1.5, 0.8
+    l_true = 1.0 / c
+    params = replace(PARAMS_P1, l_min=0.1, outlier_min_periods=100000, avg_periods=100000)
+    est = NetTorqueEstimator(params, DRIVELINE, DT_S)
+    inp = _steady_inputs()
+    w_t0 = inp.trans_in_speed_rad_s
+    rng = np.random.default_rng(21)
+
+    def hold(seconds: float) -> None:
+        for _ in range(int(round(seconds / DT_S))):
+            inp.t_s += DT_S
+            inp.trans_in_speed_rad_s = w_t0 + sigma_w_t * rng.standard_normal()
+            est.step(inp)
+
+    hold(1.0)
+    records = []
+    for i in range(800):
+        inp.piston_pos_mm = 3.0
+        hold(0.2)
+        sign = 1.0 if i % 2 == 0 else -1.0
+        inp.eng_torque_nom_nm += sign * c * dT_true_nm
+        inp.mot_torque_nm -= sign * dT_true_nm
+        hold(0.3)
+        inp.piston_pos_mm = 8.0
+        hold(0.3)
+        records.append(est.last_period)
+    assert len({id(r) for r in records}) == len(records) == est.n_periods + est.n_discarded["period1"]["implausible"]
+    dT_nom = np.array([r.dT_e_nom_nm for r in records])
+    dT_back = np.array([r.dT_e_back_nm for r in records])
+    assert np.allclose(np.abs(dT_nom), c * dT_true_nm, rtol=1e-3)
+    noise = dT_back - l_true * dT_nom
+    assert 15.0 < np.std(noise) < 30.0                    # the issue's 20-30 Nm per second
+    accepted = np.array([r.accepted for r in records])
+    assert accepted.mean() > 0.95                         # the symmetric gate at 2.5 sigma
+    # signed: N15 with eps = sign(dT_e_nom) dT_e_back - l |dT_e_nom|, mean 0 at l
+    l_signed = dT_back / dT_nom
+    bound = 0.05
+    assert abs(np.mean(l_signed[accepted]) - l_true) < bound
+    assert abs(est.l_avg - l_true) < bound
+    # the printed form on the same samples: |dT_e_back| / |dT_e_nom| ...
+    l_rectified = np.abs(dT_back) / np.abs(dT_nom)
+    bias_rectified = np.mean(l_rectified) - l_true
+    # ... and its other half, discarding the periods of opposite sign
+    bias_truncated = np.mean(l_signed[dT_back * dT_nom > 0.0]) - l_true
+    print(f"\nl = {l_true:.3f}, dT_e_back noise sd {np.std(noise):.1f} Nm on {c * dT_true_nm:.0f} Nm: signed "
+          f"l_avg {est.l_avg - l_true:+.3f}; rectified {bias_rectified:+.3f}, opposite signs discarded "
+          f"{bias_truncated:+.3f}")
+    assert bias_rectified > 3 * bound and bias_truncated > 3 * bound
 
 
 # ------------------------------------------------------------------ bad data
@@ -426,7 +486,7 @@ def test_bad_data_inside_a_period_never_moves_l_hat():
     expected = {reason: 0 for reason in DISCARD_REASONS}
     for *_, reason in FAULTS:
         expected[reason] += 1
-    assert est.n_discarded == expected
+    assert est.n_discarded == {"period1": expected}
     # the same windows, clean, do move l_hat: the faults were what stopped them
     assert clean.n_periods == n_clean + len(FAULTS)
     assert clean.l_hat != l_before
@@ -458,14 +518,14 @@ def test_a_period_far_from_the_running_average_is_discarded_as_an_outlier():
     est, hist = run(PARAMS_P1, bus, _around(windows, n, n, fault))
     r, lh, la = hist[n]
     l_k = abs(r.dT_e_back_nm / r.dT_e_nom_nm)
-    assert (1.0 + PARAMS_P1.outlier_rel) * la < l_k < PARAMS_P1.l_max * PARAMS_P1.ratio_gate
+    assert (1.0 + PARAMS_P1.outlier_rel) * la < l_k < la + PARAMS_P1.l_gate_width
     assert r.reason == "outlier" and not r.accepted
     assert (lh, la) == hist[n - 1][1:]                        # bit for bit
-    assert est.n_discarded["outlier"] == 1 and est.n_periods == len(windows) - 1
+    assert est.n_discarded["period1"]["outlier"] == 1 and est.n_periods == len(windows) - 1
     # before the average is established the gate is open: the same fault is learned from
     k = n - 8
     early, early_hist = run(PARAMS_P1, bus, _around(windows, k, k, fault))
-    assert early_hist[k][0].accepted and early.n_discarded["outlier"] == 0
+    assert early_hist[k][0].accepted and early.n_discarded["period1"]["outlier"] == 0
 
 
 def test_the_outlier_gate_cannot_lock_out_a_changed_torque_constant():
@@ -486,7 +546,7 @@ def test_the_outlier_gate_cannot_lock_out_a_changed_torque_constant():
     assert hist[-1][2] > hist[n0 + n_out - 1][2] + 0.05      # l_avg moves towards 1/0.6
     assert abs(est.l_hat - 1.0 / 0.6) < abs(hist[n0 - 1][1] - 1.0 / 0.6) / 2
     locked, _ = run(replace(params, outlier_max_in_row=100000), bus, faults)
-    assert locked.n_discarded["outlier"] == len(windows) - n0
+    assert locked.n_discarded["period1"]["outlier"] == len(windows) - n0
     assert locked.l_avg == hist[n0 - 1][2]
 
 
@@ -514,7 +574,7 @@ def test_constant_torque_period_is_discarded_as_small_change():
     _advance(est, inp, 0.5)
     inp.piston_pos_mm = 8.0
     _advance(est, inp, 0.1)
-    assert est.n_discarded["small_change"] == 1
+    assert est.n_discarded["period1"]["small_change"] == 1
     assert est.last_period.reason == "small_change"
     assert est.last_period.dT_e_nom_nm == pytest.approx(0.0, abs=1e-9)
     assert est.l_hat == 1.2 and est.n_periods == 0
@@ -540,7 +600,7 @@ def test_period_1_at_standstill_is_discarded(standstill):
     assert est.last_period.reason == ("standstill" if standstill else "accepted")
     if not standstill:
         assert est.last_period.dT_e_back_nm == pytest.approx(40.0, rel=0.01)
-    assert est.n_discarded["standstill"] == (1 if standstill else 0)
+    assert est.n_discarded["period1"]["standstill"] == (1 if standstill else 0)
     assert est.n_periods == (0 if standstill else 1)
 
 
@@ -550,7 +610,7 @@ def test_stuck_piston_gives_one_too_long_period_and_waits_for_the_window_to_end(
     _advance(est, inp, 1.0)
     inp.piston_pos_mm = 3.0
     _advance(est, inp, 3.0 * PARAMS_P1.period1_max_s)
-    assert est.n_discarded["too_long"] == 1
+    assert est.n_discarded["period1"]["too_long"] == 1
     assert not est.active                      # cut, and no new period while still inside
     rec = est.last_period
     assert rec.t_end_s - rec.t_start_s == pytest.approx(PARAMS_P1.period1_max_s, abs=2 * DT_S)
@@ -574,7 +634,193 @@ def test_period_right_after_missing_data_is_unsettled():
     inp.piston_pos_mm = 8.0
     _advance(est, inp, 0.1)
     assert est.last_period.reason == "unsettled"
-    assert est.n_discarded["unsettled"] == 1
+    assert est.n_discarded["period1"]["unsettled"] == 1
+
+
+# ------------------------------------------------------------------ open-clutch windows
+# A synthetic engine with the clutch open, integrated at 1 ms, sampled every 10 ms: J_e dw_e =
+# T_e - b_d (w_e - w_m); T_e = T_ind - T_f(w_e) (friction of a 1.6 l engine), T_ind following its
+# request with 80 ms; a speed PI in the ECU. Each 12 s cycle: locked to the motor at 250 rad/s
+# (1 s), released: fuel cut, the engine runs down until the idle controller catches it at 104
+# rad/s and holds idle (84 rad/s), at 5 s it is sped up to 15 rad/s above the motor (the run-up of
+# a start's synchronisation), slips and locks. The ECU reports T_e_nom = c (T_e - offset), and it
+# reaches the tick WIN_LAG_S older than the speeds (the parser moves speeds to the tick,
+# bus/dbcmap.py); white speed noise, 0.1 Nm torque resolution. l = 1/c, the map's offset b =
+# WIN_OFFSET_NM.
+
+W_MOTOR_RAD_S = 250.0
+W_IDLE_RAD_S_WIN = 84.0
+ENGINE_FRICTION = (12.35, 0.0175, 5.8e-5)     # T_f = f0 + f1 w + f2 w^2, Nm (w in rad/s)
+EMS_KP_NM_S_RAD, EMS_KI_NM_RAD, TORQUE_LAG_S = 2.0, 10.0, 0.08
+DRAG_NM_S_RAD = 0.005
+WIN_CYCLE_S = 12.0
+WIN_CYCLES = 4
+WIN_OFFSET_NM = 4.0
+WIN_LAG_S = 0.005
+PARAMS_WIN = NetTorqueParams(periods=("windows",))
+
+
+def _friction_nm(w: float) -> float:
+    f0, f1, f2 = ENGINE_FRICTION
+    return f0 + w * (f1 + f2 * w)
+
+
+@lru_cache(maxsize=None)
+def simulate_open_clutch(c: float, n_cycles: int = WIN_CYCLES, seed: int = 0,
+                         noise_rad_s: float = 0.2) -> dict[str, np.ndarray]:
+    """Bus view of the synthetic engine (block comment above)."""
+    rng = np.random.default_rng(seed)
+    sub = round(DT_S / PLANT_STEP_S)
+    w_e, T_ind, integrator = W_MOTOR_RAD_S, 40.0 + _friction_nm(W_MOTOR_RAD_S), 0.0
+    state, mode, setpoint, synced_s = "locked", MODE_REQ_LOCK, W_IDLE_RAD_S_WIN, 0.0
+    rows = []
+    for k in range(int(round(n_cycles * WIN_CYCLE_S / DT_S))):
+        tau = (k * DT_S) % WIN_CYCLE_S
+        # hybrid controller and engine ECU, every 10 ms
+        if tau < 1.0:
+            state, mode = "locked", MODE_REQ_LOCK
+        elif state == "locked" and tau < 2.0:
+            state, mode = "fuel cut", MODE_REQ_OPEN
+        elif state == "fuel cut" and w_e < W_IDLE_RAD_S_WIN + 20.0:
+            state, setpoint, integrator = "idle", w_e, 0.0
+        elif state == "idle" and tau >= 5.0:
+            state = "sync"
+        elif state == "sync":
+            target = W_MOTOR_RAD_S + 15.0
+            setpoint = min(setpoint + 150.0 * DT_S, target)
+            synced_s = synced_s + DT_S if abs(w_e - target) < 2.0 else 0.0
+            if synced_s > 0.2:
+                state, mode = "slip", MODE_REQ_SLIP
+        elif state == "slip" and abs(w_e - W_MOTOR_RAD_S) < 1.0:
+            state, mode = "locked", MODE_REQ_LOCK
+        if state in ("idle", "sync"):
+            err = setpoint - w_e
+            integrator += EMS_KI_NM_RAD * err * DT_S
+            T_req = EMS_KP_NM_S_RAD * err + integrator + _friction_nm(w_e)
+        elif state == "fuel cut":
+            T_req = 0.0
+        else:
+            T_req = 40.0 + _friction_nm(w_e)
+        T_req = min(max(T_req, 0.0), 200.0)
+        rows.append((k * DT_S, w_e + noise_rad_s * rng.standard_normal(),
+                     W_MOTOR_RAD_S + 0.5 * noise_rad_s * rng.standard_normal(),
+                     T_ind - _friction_nm(w_e), mode, 0.0 if mode == MODE_REQ_OPEN else 7.0))
+        for _ in range(sub):
+            T_ind += (T_req - T_ind) * PLANT_STEP_S / TORQUE_LAG_S
+            if state == "locked":
+                w_e = W_MOTOR_RAD_S
+            else:
+                slip = w_e - W_MOTOR_RAD_S
+                T_ec = DRAG_NM_S_RAD * slip + (40.0 * math.copysign(1.0, slip) if state == "slip" else 0.0)
+                w_e += PLANT_STEP_S * (T_ind - _friction_nm(w_e) - T_ec) / J_E_KGM2
+    t, w_e_s, w_m_s, T_e, mode_s, d_a = np.array(rows).T
+    T_e_late = np.interp(t - WIN_LAG_S, t, T_e)
+    return {"t": t, "w_e": w_e_s, "w_m": w_m_s, "T_e_nom": np.round(c * (T_e_late - WIN_OFFSET_NM), 1),
+            "mode": mode_s, "d_a": d_a}
+
+
+def run_windows(params: NetTorqueParams, bus: dict[str, np.ndarray], est: NetTorqueEstimator | None = None,
+                ticks: range | None = None):
+    """Feed the synthetic engine's ticks (all, or ``ticks``); the estimator and every closed window."""
+    est = est or NetTorqueEstimator(params, DRIVELINE, DT_S, drag_nm_s_rad=DRAG_NM_S_RAD)
+    inp = TickInputs(gear=3.0, shift_active=0.0, wheel_speed_rad_s=40.0, mot_torque_nm=0.0,
+                     measurements_valid=True, request_valid=True)
+    records, last = [], est.last_window
+    for k in range(len(bus["t"])) if ticks is None else ticks:
+        inp.t_s = bus["t"][k]
+        inp.eng_speed_rad_s = bus["w_e"][k]
+        inp.mot_speed_rad_s = inp.trans_in_speed_rad_s = bus["w_m"][k]
+        inp.eng_torque_nom_nm = bus["T_e_nom"][k]
+        inp.clutch_mode_req = bus["mode"][k]
+        inp.piston_pos_mm = bus["d_a"][k]
+        inp.piston_press_bar = bus["p_bar"][k] if "p_bar" in bus else math.nan
+        est.step(inp)
+        if est.last_window is not last:
+            last = est.last_window
+            records.append(last)
+    return est, records
+
+
+@pytest.mark.parametrize("c", [0.7, 1.5])
+def test_open_clutch_windows_learn_l_and_their_intercept_absorbs_the_offset(c):
+    est, records = run_windows(PARAMS_WIN, simulate_open_clutch(c))
+    l_true = 1.0 / c
+    # per cycle two windows: the fuel-cut run-down with the idle catch (cut at win_max_s), and
+    # idle with the run-up to the motor; nothing discarded
+    assert [r.reason for r in records] == ["accepted"] * 2 * WIN_CYCLES
+    assert est.n_windows == est.n_accepted["windows"] == 2 * WIN_CYCLES
+    for r in records:
+        assert abs(r.l - l_true) < 0.01
+        assert r.offset_nm == pytest.approx(WIN_OFFSET_NM, abs=0.1)
+        assert r.lag_s == pytest.approx(WIN_LAG_S, abs=0.002)
+        assert r.spread_nm > 5.0 * c
+    assert abs(est.l_win - l_true) < 0.01
+    # windows alone: the observer's l is theirs
+    assert est.torque_constant == est.l_win
+    print(f"\nc={c}: l_win c {est.l_win * c:.4f}, offsets {min(r.offset_nm for r in records):.2f}.."
+          f"{max(r.offset_nm for r in records):.2f} Nm, lags {min(r.lag_s for r in records) * 1e3:.1f}.."
+          f"{max(r.lag_s for r in records) * 1e3:.1f} ms")
+
+
+def test_with_the_piston_position_missing_the_measured_pressure_tells_the_clutch_open():
+    bus = simulate_open_clutch(0.7)
+    _, by_position = run_windows(PARAMS_WIN, bus)
+    no_position = dict(bus, d_a=np.full_like(bus["d_a"], np.nan))
+    pressure = np.where(bus["mode"] == MODE_REQ_OPEN, 0.1, 6.0)
+    _, by_pressure = run_windows(PARAMS_WIN, dict(no_position, p_bar=pressure))
+    assert by_pressure == by_position and len(by_position) == 2 * WIN_CYCLES
+    # neither known: the clutch might be closed, no window
+    est, none = run_windows(PARAMS_WIN, no_position)
+    assert none == [] and est.info_win == 0.0
+
+
+def _open_idle(est: NetTorqueEstimator, seconds: float, T_e_nom: float = 10.0) -> None:
+    """Clutch open, the engine idling on a constant nominal torque (speed noise only)."""
+    inp = TickInputs(t_s=0.0, eng_speed_rad_s=W_IDLE_RAD_S_WIN, mot_speed_rad_s=W_MOTOR_RAD_S,
+                     trans_in_speed_rad_s=W_MOTOR_RAD_S, eng_torque_nom_nm=T_e_nom, mot_torque_nm=0.0,
+                     gear=3.0, shift_active=0.0, wheel_speed_rad_s=40.0, piston_pos_mm=0.0,
+                     clutch_mode_req=MODE_REQ_OPEN, measurements_valid=True, request_valid=True)
+    rng = np.random.default_rng(4)
+    for _ in range(int(round(seconds / DT_S))):
+        inp.eng_speed_rad_s = W_IDLE_RAD_S_WIN + 0.2 * rng.standard_normal()
+        est.step(inp)
+    inp.clutch_mode_req = MODE_REQ_SLIP
+    est.step(inp)
+
+
+def test_windows_without_spread_or_samples_are_discarded_and_counted():
+    est = NetTorqueEstimator(PARAMS_WIN, DRIVELINE, DT_S, drag_nm_s_rad=DRAG_NM_S_RAD)
+    _open_idle(est, 2.0)
+    assert est.last_window.reason == "no_spread" and est.last_window.spread_nm < 0.01
+    # open for less than filter_settle_s + win_min_samples ticks
+    _open_idle(est, PARAMS_WIN.filter_settle_s + 0.5 * PARAMS_WIN.win_min_samples * DT_S)
+    assert est.last_window.reason == "few_samples"
+    assert est.n_discarded == {"windows": {"few_samples": 1, "no_spread": 1, "implausible": 0}}
+    assert est.n_accepted == {"windows": 0}
+    assert (est.l_win, est.info_win, est.n_windows, est.torque_constant) == (1.0, 0.0, 0, 1.0)
+
+
+def test_a_restart_with_the_persisted_state_continues_the_windows_estimate():
+    """Stopped between two cycles, the learned (l_win, info_win, n_windows) saved and loaded
+    (learned.py) and a new estimator started from them: the same estimate as without the stop."""
+    bus = simulate_open_clutch(0.7)
+    k_stop = int(round(2 * WIN_CYCLE_S / DT_S))            # clutch locked: no window open
+    whole, _ = run_windows(PARAMS_WIN, bus)
+    before, _ = run_windows(PARAMS_WIN, bus, ticks=range(k_stop))
+    cparams = ControllerParams(netorque=PARAMS_WIN)
+    saved = replace(LearnedState.nominal(cparams), l_win=before.l_win, info_win=before.info_win,
+                    n_windows=before.n_windows)
+    state, problem = LearnedState.from_dict(json.loads(json.dumps(saved.to_dict())), cparams)
+    assert problem is None
+    restarted = NetTorqueEstimator(PARAMS_WIN, DRIVELINE, DT_S, l_win=state.l_win, info_win=state.info_win,
+                                   n_windows=state.n_windows, drag_nm_s_rad=DRAG_NM_S_RAD)
+    after, _ = run_windows(PARAMS_WIN, bus, est=restarted, ticks=range(k_stop, len(bus["t"])))
+    assert after.n_windows == whole.n_windows == 2 * WIN_CYCLES
+    assert after.l_win == pytest.approx(whole.l_win, abs=1e-12)
+    assert after.info_win == pytest.approx(whole.info_win, rel=1e-12)
+    # started from nominal instead, the second half alone: half the information
+    fresh, _ = run_windows(PARAMS_WIN, bus, ticks=range(k_stop, len(bus["t"])))
+    assert fresh.info_win < 0.6 * whole.info_win
 
 
 # ------------------------------------------------------------------ interface
@@ -591,18 +837,43 @@ def test_observer_gets_the_configured_value_and_compensated_torque():
     assert math.isnan(est.est_eng_torque_nm)
 
 
+def test_the_torque_constant_weighs_the_kinds_by_their_information():
+    info_w = 3000.0
+    kw = {"l_avg": 1.2, "n_periods": 50, "l_win": 1.4, "info_win": info_w}
+    p = NetTorqueParams()                                  # period 1 and windows
+    both = NetTorqueEstimator(p, DRIVELINE, DT_S, **kw)
+    # the periods' l_avg is a mean of avg_periods periods, each scattering by period_l_sd_rel
+    info_p = p.avg_periods / (p.period_l_sd_rel * 1.2) ** 2
+    assert both.info_periods == pytest.approx(info_p)
+    assert both.torque_constant == pytest.approx((info_p * 1.2 + info_w * 1.4) / (info_p + info_w))
+    assert both.step(_steady_inputs()) == both.torque_constant
+    # l_hat: the normalized gradient is worth (2 - mu)/mu periods
+    inst = NetTorqueEstimator(replace(p, observer_uses="instantaneous"), DRIVELINE, DT_S, l_hat=1.1, **kw)
+    assert inst.info_periods == pytest.approx((2.0 - p.mu) / p.mu / (p.period_l_sd_rel * 1.1) ** 2)
+    # a kind that does not run has no say, whatever was restored
+    assert NetTorqueEstimator(PARAMS_P1, DRIVELINE, DT_S, **kw).torque_constant == 1.2
+    assert NetTorqueEstimator(PARAMS_WIN, DRIVELINE, DT_S, **kw).torque_constant == 1.4
+    # nothing learned by either: the periods' (restored or nominal) value
+    assert NetTorqueEstimator(p, DRIVELINE, DT_S, l_avg=1.2, l_win=1.4).torque_constant == 1.2
+
+
 def test_restored_values_are_projected_onto_bounds():
     p = NetTorqueParams()
-    est = NetTorqueEstimator(p, DRIVELINE, DT_S, l_hat=9.0, l_avg=math.nan, n_periods=-4)
+    est = NetTorqueEstimator(p, DRIVELINE, DT_S, l_hat=9.0, l_avg=math.nan, n_periods=-4, l_win=0.0,
+                             info_win=-1.0, n_windows=2.5)
     assert est.l_hat == p.l_max
     assert est.l_avg == 1.0
     assert est.n_periods == 0
+    assert (est.l_win, est.info_win, est.n_windows) == (p.l_min, 0.0, 0)
     assert NetTorqueEstimator(p, DRIVELINE, DT_S, l_hat=0.01).l_hat == p.l_min
+    assert NetTorqueEstimator(p, DRIVELINE, DT_S, info_win=1e300).info_win == p.win_info_max
+    assert NetTorqueEstimator(p, DRIVELINE, DT_S, info_win=math.nan).info_win == 0.0
 
 
 @pytest.mark.parametrize("kwargs", [
     {"mu": 0.0}, {"mu": 2.0}, {"L1_mm": 5.0, "L2_mm": 5.0}, {"l_min": 1.5, "l_max": 1.2},
-    {"p2_gear_hold_min_s": 8.0, "p2_gear_hold_max_s": 2.0}, {"period": "period3"},
+    {"p2_gear_hold_min_s": 8.0, "p2_gear_hold_max_s": 2.0}, {"periods": ("period3",)},
+    {"periods": ("period1", "period1")}, {"l_gate_width": 1.0},
     {"observer_uses": "median"},
 ])
 def test_inconsistent_params_are_rejected(kwargs):
@@ -611,17 +882,21 @@ def test_inconsistent_params_are_rejected(kwargs):
 
 
 def test_step_never_raises_on_any_input():
-    est = NetTorqueEstimator(NetTorqueParams(period="both"), DRIVELINE, DT_S)
+    est = NetTorqueEstimator(NetTorqueParams(periods=("period1", "period2", "windows")), DRIVELINE, DT_S)
     inp = TickInputs()
     values = (math.nan, math.inf, -math.inf, 0.0, -1.0, 1e300, 15.0, 3.0, 2.5)
     rng = np.random.default_rng(5)
     fields = ("eng_speed_rad_s", "eng_torque_nom_nm", "mot_speed_rad_s", "mot_torque_nm",
-              "trans_in_speed_rad_s", "gear", "shift_active", "wheel_speed_rad_s", "piston_pos_mm")
+              "trans_in_speed_rad_s", "gear", "shift_active", "wheel_speed_rad_s", "piston_pos_mm",
+              "piston_press_bar", "clutch_mode_req")
+    p = est.params
     for k in range(3000):
         for f in fields:
             setattr(inp, f, values[rng.integers(len(values))])
         inp.measurements_valid = bool(k % 3)
+        inp.request_valid = bool(k % 2)
         inp.t_s = k * DT_S
         l = est.step(inp)
-        assert math.isfinite(l)
-        assert NetTorqueParams().l_min <= est.l_hat <= NetTorqueParams().l_max
+        assert math.isfinite(l) and p.l_min <= l <= p.l_max
+        assert p.l_min <= est.l_hat <= p.l_max and p.l_min <= est.l_win <= p.l_max
+        assert 0.0 <= est.info_win <= p.win_info_max

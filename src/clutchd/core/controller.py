@@ -98,7 +98,8 @@ class Controller:
         self.params = params
         self.dt_s = dt_s
         self.netorque = NetTorqueEstimator(params.netorque, params.driveline, dt_s,
-                                           state.l_hat, state.l_avg, state.n_periods)
+                                           state.l_hat, state.l_avg, state.n_periods, state.l_win, state.info_win,
+                                           state.n_windows, drag_nm_s_rad=params.tptm.drag_nm_s_rad)
         obs, line = params.observer, params.driveline
         self.observer = ClutchTorqueObserver(obs, line.J_e_kgm2, dt_s)
         self.fused = FusedEstimator(FusedModel(obs.fused, line.J_e_kgm2, line.J_m_kgm2, dt_s), obs.reinit_after_s,
@@ -269,4 +270,5 @@ class Controller:
                             delta_bar=adaptation.at_reference(ind.delta_bar), n_delta=ind.n_delta,
                             m_lambda=ind.m_lambda, rls_x=(rls.alpha, adaptation.beta_at_reference(rls.beta)),
                             rls_p=((rls.p11, rls.p12), (rls.p12, rls.p22)), l_hat=net.l_hat, l_avg=net.l_avg,
-                            n_periods=net.n_periods, engagements=self.detector.count)
+                            n_periods=net.n_periods, engagements=self.detector.count, l_win=net.l_win,
+                            info_win=net.info_win, n_windows=net.n_windows)

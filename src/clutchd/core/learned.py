@@ -3,7 +3,8 @@
 ``LearnedState`` is a frozen snapshot of everything clutchd learns: the TPTM
 parameters of the independent method (alpha, beta_bar, and the averages of
 W26-W27 behind beta), the RLS state (x, P; W17-W24) and the torque constant of
-the net-torque estimate (l_hat, l_avg, N15-N16), plus counters.
+the net-torque estimate (l_hat, l_avg, N15-N16, from the application periods;
+l_win, info_win from the open-clutch windows, netorque.py), plus counters.
 
 It is versioned and keyed to the configuration it was learned under
 (``config_key``: a hash of the nominal maps and every bound), so values learned
@@ -15,7 +16,13 @@ Fields and units: alpha (-), beta_bar (bar), lambda_bar (bar, = lambda_n +
 beta_bar, the learned touch point in target pressure), delta_bar (bar, W26
 mean of the latest engagement) with its sample count n_delta, m_lambda (W27
 count, capped), rls_x = (alpha, beta), rls_p = P (2x2, symmetric), l_hat and
-l_avg (-), n_periods (accepted net-torque periods), engagements.
+l_avg (-), n_periods (accepted net-torque periods), engagements, l_win (-, the
+windows' torque constant), info_win (-, its information: 1/variance, 0 = none
+learned) and n_windows (accepted windows).
+
+Version 2 added l_win, info_win, n_windows; a version-1 file is read with them
+at nominal (nothing learned from windows: the state of an engine no window has
+seen), so an upgrade keeps what the clutch has learned.
 """
 
 from __future__ import annotations
@@ -31,7 +38,8 @@ from clutchd.core.tptm import MonotoneMap
 if TYPE_CHECKING:
     from clutchd.core.controller import ControllerParams
 
-LEARNED_STATE_VERSION = 1
+LEARNED_STATE_VERSION = 2
+_READABLE_VERSIONS = (1, LEARNED_STATE_VERSION)
 _CONSISTENCY_TOL = 1e-9       # lambda_bar - lambda_n vs beta_bar, |P12| vs its bound (round-off)
 
 
@@ -42,7 +50,7 @@ def config_key(params: "ControllerParams") -> str:
         "tptm": [t.pressure_bar, t.torque_nm], "cpm": [f.cpm_current_ma, f.cpm_pressure_bar],
         "alpha": [t.alpha_min, t.alpha_max], "beta": [t.beta_min_bar, t.beta_max_bar],
         "rls_p": [r.p_alpha_min, r.p_alpha_max, r.p_beta_min_bar2, r.p_beta_max_bar2, r.rho_max],
-        "l": [n.l_min, n.l_max],
+        "l": [n.l_min, n.l_max]
     }
     return hashlib.sha256(json.dumps(basis, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -63,16 +71,20 @@ class LearnedState:
     l_avg: float
     n_periods: int
     engagements: int
+    l_win: float = 1.0
+    info_win: float = 0.0
+    n_windows: int = 0
 
     @classmethod
     def nominal(cls, params: "ControllerParams") -> "LearnedState":
-        """The state of a new clutch: nominal maps (alpha 1, beta 0), l = 1, RLS at its initial P."""
+        """The state of a new clutch: nominal maps (alpha 1, beta 0), l = 1 (no window's information),
+        RLS at its initial P."""
         lambda_n = _lambda_n(params)
         r = params.tptm.rls
         return cls(version=LEARNED_STATE_VERSION, config_key=config_key(params), alpha=1.0, beta_bar=0.0,
                    lambda_bar=lambda_n, delta_bar=lambda_n, n_delta=0, m_lambda=0, rls_x=(1.0, 0.0),
                    rls_p=((r.p0_alpha, 0.0), (0.0, r.p0_beta_bar2)), l_hat=1.0, l_avg=1.0, n_periods=0,
-                   engagements=0)
+                   engagements=0, l_win=1.0, info_win=0.0, n_windows=0)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict (tuples become lists) with "version"."""
@@ -97,8 +109,8 @@ class LearnedState:
     def _parse(cls, d: Any, params: "ControllerParams") -> "LearnedState":
         if not isinstance(d, dict):
             raise TypeError(f"expected a mapping, got {type(d).__name__}")
-        if d.get("version") != LEARNED_STATE_VERSION:
-            raise ValueError(f"version {d.get('version')!r} is not {LEARNED_STATE_VERSION}")
+        if d.get("version") not in _READABLE_VERSIONS:
+            raise ValueError(f"version {d.get('version')!r} is not one of {_READABLE_VERSIONS}")
         if d.get("config_key") != config_key(params):
             raise ValueError(f"config_key {d.get('config_key')!r} does not match this configuration "
                              f"({config_key(params)}): learned under other maps or bounds")
@@ -117,7 +129,8 @@ class LearnedState:
                    rls_p=((_number(rls_p[0], 0, "rls_p"), _number(rls_p[0], 1, "rls_p")),
                           (_number(rls_p[1], 0, "rls_p"), _number(rls_p[1], 1, "rls_p"))),
                    l_hat=_number(d, "l_hat"), l_avg=_number(d, "l_avg"),
-                   n_periods=_count(d, "n_periods"), engagements=_count(d, "engagements"))
+                   n_periods=_count(d, "n_periods"), engagements=_count(d, "engagements"),
+                   **_windows(d))
 
     def problem(self, params: "ControllerParams") -> str | None:
         """None if every value lies within its configured bounds, else the first violation."""
@@ -140,6 +153,8 @@ class LearnedState:
             (abs(p12) <= r.rho_max * math.sqrt(p11 * p22) + _CONSISTENCY_TOL, "rls_p correlation beyond rho_max"),
             (n.l_min <= self.l_hat <= n.l_max, f"l_hat {self.l_hat} outside [{n.l_min}, {n.l_max}]"),
             (n.l_min <= self.l_avg <= n.l_max, f"l_avg {self.l_avg} outside [{n.l_min}, {n.l_max}]"),
+            (n.l_min <= self.l_win <= n.l_max, f"l_win {self.l_win} outside [{n.l_min}, {n.l_max}]"),
+            (0.0 <= self.info_win <= n.win_info_max, f"info_win {self.info_win} outside [0, {n.win_info_max}]"),
         )
         for ok, message in checks:
             if not ok:
@@ -167,3 +182,10 @@ def _count(d: dict, key: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise ValueError(f"{key}: expected a non-negative integer, got {value!r}")
     return value
+
+
+def _windows(d: dict) -> dict[str, Any]:
+    """The open-clutch windows' fields; a version-1 file predates them (nothing learned from windows)."""
+    if d["version"] == 1:
+        return {"l_win": 1.0, "info_win": 0.0, "n_windows": 0}
+    return {"l_win": _number(d, "l_win"), "info_win": _number(d, "info_win"), "n_windows": _count(d, "n_windows")}

@@ -132,7 +132,10 @@ def print_summary(result: LogResult) -> None:
         print(f"  estimates left empty for want of inputs: {', '.join(missing['outputs_left_empty'])}")
     print(f"  applied target pressure: {s['applied_pressure_source']}")
     final = s["learned_final"]
-    print(f"  engagements {s['engagements']}, net-torque periods {s['periods']}; learned: alpha {final['alpha']:.4f}, "
+    kinds = ", ".join(f"{kind} {n['accepted']}/{n['accepted'] + sum(n['discarded'].values())}"
+                      for kind, n in s["netorque"].items())
+    print(f"  engagements {s['engagements']}, net-torque periods {s['periods']} (accepted/closed: {kinds}); "
+          f"learned: alpha {final['alpha']:.4f}, "
           f"beta {final['beta_bar']:+.4f} bar, l {final['l_hat']:.4f}")
     spans = s["invalid_spans"]
     print(f"  inputs invalid {spans['measurements']['total_s']:.2f} s in {spans['measurements']['count']} spans, "

@@ -65,7 +65,7 @@ APPLIED_OUTPUT = "target_pressure"
 
 # The summary's keys in the order it is written (Replayer.summary)
 SUMMARY_KEYS = ("ticks", "first_tick_s", "last_tick_s", "duration_s", "log_start_s", "engagements", "periods",
-                "learned_start", "learned_final", "frames_received", "applied_pressure_frames", "counters",
+                "netorque", "learned_start", "learned_final", "frames_received", "applied_pressure_frames", "counters",
                 "gate", "invalid_spans", "late_frames", "max_late_s", "gaps", "bad_timestamps")
 
 
@@ -404,9 +404,13 @@ class Replayer:
         not this one (this one then holds only the control half's results)."""
         front = frontend if frontend is not None else self.frontend_summary()
         learned = self.pipeline.learned_state()
+        net = self.pipeline.controller.netorque
         control = {
             "engagements": learned.engagements - self.start_engagements,
             "periods": learned.n_periods - self.start_periods,
+            # per kind of net-torque period (netorque.py): accepted, discarded by reason
+            "netorque": {kind: {"accepted": n, "discarded": {r: c for r, c in net.n_discarded[kind].items() if c}}
+                         for kind, n in net.n_accepted.items()},
             "learned_start": self.learned_start.to_dict(),
             "learned_final": learned.to_dict(),
             "gate": {k: v for k, v in self.pipeline.gate.counters.items() if v},
