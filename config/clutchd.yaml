@@ -336,6 +336,12 @@ control:
       p_beta_max_bar2: 0.25
       rho_max: 0.98
       innovation_clip_sigma: 3.0
+    guard:
+      enabled: true
+      engagements: 3
+      margin_nm: 1.0
+      pull_per_engagement: 0.5
+      min_samples: 20
   pack_thermal:
     heat_capacity_j_k: 900.0
     to_oil_w_k: 45.0
@@ -386,6 +392,7 @@ control:
     periods:
     - period1
     - windows
+    - neutral
     L1_mm: 5.6
     L2_mm: 7.1
     period1_max_s: 3.0

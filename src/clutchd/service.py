@@ -304,7 +304,8 @@ class Service:
                 f"rejected={parser.rejected} counter_jumps={parser.counter_jumps} "
                 f"clamped={parser.request_abs + parser.request_rate} "
                 f"implausible={self.controller.adaptation.implausible} "
-                f"disagree={self.controller.crosscheck.episodes} {kinds}"
+                f"disagree={self.controller.crosscheck.episodes} guard={self.controller.adaptation.guard.episodes} "
+                f"{kinds}"
                 f"late_ticks={self.counters.late_ticks} fault_flags={flags}")
 
     # -- persistence ------------------------------------------------------------------------

@@ -144,13 +144,16 @@ SPEED_LSB_RAD_S = 0.25 * 2.0 * math.pi / 60.0   # EMS_1.EngSpeed resolution (bus
 def run_engagements(pipeline: Pipeline, truths: list[tuple[float, float]], profiles: list[list[float]],
                     seed: int, torque_noise_nm: float = 0.0, estimate_noise_nm: float = 0.0,
                     outlier_prob: float = 0.0, outlier_nm: float = 0.0,
-                    rig: EngineClutchRig | None = None) -> list[EngagementResult]:
+                    rig: EngineClutchRig | None = None, torque_factors: list[float] | None = None,
+                    on_engagement=None) -> list[EngagementResult]:
     """One engagement per (truth, profile); returns the estimates after each engagement.
 
     ``torque_noise_nm``: white noise (1 sigma) on the engine torque signal the
     observer uses; the speed is quantized to the bus resolution. ``estimate_noise_nm``:
     white noise added to the observer's output, and outliers of +-``outlier_nm`` with
     probability ``outlier_prob`` per tick (a harsher test of the adapters alone).
+    ``torque_factors``: per engagement, the engine ECU reports that times its torque (a wrong
+    engine map, c). ``on_engagement(k)``: called after engagement k (0-based) has run.
     """
     rng = random.Random(seed)
     rig = rig or EngineClutchRig()
@@ -162,11 +165,12 @@ def run_engagements(pipeline: Pipeline, truths: list[tuple[float, float]], profi
         obs.step(t_e, w_e, True)
         ad.step(0.0, 0.0, False)
         rig.advance(0.0, *truths[0])
-    for (alpha, beta), profile in zip(truths, profiles):
+    for k, ((alpha, beta), profile) in enumerate(zip(truths, profiles)):
         worst_a = worst_b = 0.0
+        factor = torque_factors[k] if torque_factors else 1.0
         for p_t in profile:
             t_e, w_e = rig.sample()
-            t_e += rng.gauss(0.0, torque_noise_nm)
+            t_e = factor * t_e + rng.gauss(0.0, torque_noise_nm)
             w_e = round(w_e / SPEED_LSB_RAD_S) * SPEED_LSB_RAD_S
             t_hat = obs.step(t_e, w_e, True)
             t_hat += rng.gauss(0.0, estimate_noise_nm)
@@ -182,6 +186,8 @@ def run_engagements(pipeline: Pipeline, truths: list[tuple[float, float]], profi
             p_applied = p_t
         results.append(EngagementResult((ad.independent.alpha, ad.independent.beta), (ad.rls.alpha, ad.rls.beta),
                                         (alpha, beta), (worst_a, worst_b), (ad.rls.p11, ad.rls.p12, ad.rls.p22)))
+        if on_engagement is not None:
+            on_engagement(k)
     return results
 
 

@@ -35,6 +35,7 @@ from clutchd.core.netorque import (
     DISCARD_REASONS,
     DrivelineParams,
     FilteredSignal,
+    KINDS,
     NetTorqueEstimator,
     NetTorqueParams,
     PeriodRecord,
@@ -720,10 +721,11 @@ def simulate_open_clutch(c: float, n_cycles: int = WIN_CYCLES, seed: int = 0,
 
 
 def run_windows(params: NetTorqueParams, bus: dict[str, np.ndarray], est: NetTorqueEstimator | None = None,
-                ticks: range | None = None):
-    """Feed the synthetic engine's ticks (all, or ``ticks``); the estimator and every closed window."""
+                ticks: range | None = None, gear: float = 3.0):
+    """Feed a synthetic engine's ticks (all, or ``ticks``) in ``gear``; the estimator and every
+    closed window."""
     est = est or NetTorqueEstimator(params, DRIVELINE, DT_S, drag_nm_s_rad=DRAG_NM_S_RAD)
-    inp = TickInputs(gear=3.0, shift_active=0.0, wheel_speed_rad_s=40.0, mot_torque_nm=0.0,
+    inp = TickInputs(gear=gear, shift_active=0.0, wheel_speed_rad_s=40.0 if gear else 0.0, mot_torque_nm=0.0,
                      measurements_valid=True, request_valid=True)
     records, last = [], est.last_window
     for k in range(len(bus["t"])) if ticks is None else ticks:
@@ -734,6 +736,8 @@ def run_windows(params: NetTorqueParams, bus: dict[str, np.ndarray], est: NetTor
         inp.clutch_mode_req = bus["mode"][k]
         inp.piston_pos_mm = bus["d_a"][k]
         inp.piston_press_bar = bus["p_bar"][k] if "p_bar" in bus else math.nan
+        if "T_m" in bus:
+            inp.mot_torque_nm = bus["T_m"][k]
         est.step(inp)
         if est.last_window is not last:
             last = est.last_window
@@ -823,6 +827,104 @@ def test_a_restart_with_the_persisted_state_continues_the_windows_estimate():
     assert fresh.info_win < 0.6 * whole.info_win
 
 
+# ------------------------------------------------------------------ neutral windows
+# Idle slip in neutral: the transmission clutch open, the motor held at W_MOTOR_NEUTRAL by the
+# hybrid controller's PI, the engine at idle by the ECU's; every 8 s cycle the clutch's torque
+# ramps up to 60 Nm over 1.5 s, holds 1 s and ramps down (slipping throughout: w_e > w_m), then
+# opens for 4 s. J_e dw_e = T_e - T_ec, J_m dw_m = T_ec + T_m; the ECU reports c (T_e - offset)
+# WIN_LAG_S late, the MCU g T_m + NEUTRAL_MCU_OFFSET_NM; white speed noise.
+W_MOTOR_NEUTRAL_RAD_S = 40.0
+NEUTRAL_CYCLE_S = 8.0
+NEUTRAL_CYCLES = 4
+NEUTRAL_MCU_OFFSET_NM = 1.0
+MCU_KP_NM_S_RAD, MCU_KI_NM_RAD, MCU_LAG_S = 4.0, 110.0, 0.005
+PARAMS_NEUTRAL = NetTorqueParams(periods=("neutral",))
+
+
+def _clutch_nm(tau: float) -> float:
+    return 60.0 * min(tau / 1.5, 1.0, max(0.0, (4.0 - tau) / 1.5))
+
+
+@lru_cache(maxsize=None)
+def simulate_neutral(c: float, mcu_gain: float = 1.0, seed: int = 0, noise_rad_s: float = 0.2) -> dict[str, np.ndarray]:
+    """Bus view of idle slip in neutral (block comment above)."""
+    rng = np.random.default_rng(seed)
+    sub = round(DT_S / PLANT_STEP_S)
+    w_e, w_m = W_IDLE_RAD_S_WIN, W_MOTOR_NEUTRAL_RAD_S
+    T_ind, T_m, int_e, int_m = _friction_nm(w_e), 0.0, 0.0, 0.0
+    rows = []
+    for k in range(int(round(NEUTRAL_CYCLES * NEUTRAL_CYCLE_S / DT_S))):
+        tau = (k * DT_S) % NEUTRAL_CYCLE_S
+        mode = MODE_REQ_SLIP if tau < 4.0 else MODE_REQ_OPEN
+        # engine ECU and hybrid controller, every 10 ms: speed PIs
+        err_e = W_IDLE_RAD_S_WIN - w_e
+        int_e += EMS_KI_NM_RAD * err_e * DT_S
+        T_req = min(max(EMS_KP_NM_S_RAD * err_e + int_e + _friction_nm(w_e), 0.0), 200.0)
+        err_m = W_MOTOR_NEUTRAL_RAD_S - w_m
+        int_m += MCU_KI_NM_RAD * err_m * DT_S
+        T_m_req = MCU_KP_NM_S_RAD * err_m + int_m
+        rows.append((k * DT_S, w_e + noise_rad_s * rng.standard_normal(),
+                     w_m + 0.5 * noise_rad_s * rng.standard_normal(), T_ind - _friction_nm(w_e),
+                     mcu_gain * T_m + NEUTRAL_MCU_OFFSET_NM, mode))
+        T_ec = _clutch_nm(tau) if mode == MODE_REQ_SLIP else DRAG_NM_S_RAD * (w_e - w_m)
+        for _ in range(sub):
+            T_ind += (T_req - T_ind) * PLANT_STEP_S / TORQUE_LAG_S
+            T_m += (T_m_req - T_m) * PLANT_STEP_S / MCU_LAG_S
+            w_e += PLANT_STEP_S * (T_ind - _friction_nm(w_e) - T_ec) / J_E_KGM2
+            w_m += PLANT_STEP_S * (T_ec + T_m) / DRIVELINE.J_m_kgm2
+    t, w_e_s, w_m_s, T_e, T_m_s, mode_s = np.array(rows).T
+    T_e_late = np.interp(t - WIN_LAG_S, t, T_e)
+    return {"t": t, "w_e": w_e_s, "w_m": w_m_s, "T_e_nom": np.round(c * (T_e_late - WIN_OFFSET_NM), 1),
+            "T_m": np.round(T_m_s, 1), "mode": mode_s, "d_a": np.where(mode_s == MODE_REQ_OPEN, 0.0, 7.0)}
+
+
+def run_neutral(params: NetTorqueParams, bus: dict[str, np.ndarray]):
+    """Feed the neutral idle slip's ticks; the estimator and every closed window."""
+    return run_windows(params, bus, gear=0.0)
+
+
+@pytest.mark.parametrize("c", [0.7, 1.5])
+def test_neutral_windows_learn_l_where_the_vehicle_stands(c):
+    est, records = run_neutral(PARAMS_NEUTRAL, simulate_neutral(c))
+    l_true = 1.0 / c
+    # per engagement two windows (4 s slipping, cut at win_max_s into 3 s + 1 s); the clutch's
+    # torque cancels: every fitted l within 1 %; on the full windows (rise, hold and fall) the
+    # intercept is the map's offset less the MCU's, the lag the ECU's (the short ones, a ramp
+    # down alone, leave lag and intercept nearly collinear: a wider error, a smaller weight)
+    accepted = [r for r in records if r.accepted]
+    assert {r.kind for r in records} == {"neutral"}
+    assert len(accepted) >= NEUTRAL_CYCLES and est.n_windows == len(accepted) == est.n_accepted["neutral"]
+    full = [r for r in accepted if r.n_samples == round(PARAMS_NEUTRAL.win_max_s / DT_S)]
+    assert len(full) == NEUTRAL_CYCLES
+    for r in accepted:
+        assert abs(r.l - l_true) < 0.01 * l_true
+    for r in full:
+        assert r.offset_nm == pytest.approx(WIN_OFFSET_NM - NEUTRAL_MCU_OFFSET_NM, abs=0.3)
+        assert r.lag_s == pytest.approx(WIN_LAG_S, abs=0.003)
+        assert r.l_sd <= min(s.l_sd for s in accepted if s not in full)
+    assert abs(est.l_win - l_true) < 0.005 * l_true
+    print(f"\nc={c}: l_win c {est.l_win * c:.4f} from {len(accepted)} windows, offsets "
+          f"{min(r.offset_nm for r in accepted):.2f}..{max(r.offset_nm for r in accepted):.2f} Nm")
+
+
+def test_an_mcu_gain_error_moves_the_neutral_l_by_about_as_much():
+    est, _ = run_neutral(PARAMS_NEUTRAL, simulate_neutral(1.0, mcu_gain=1.02))
+    assert est.l_win == pytest.approx(1.02, abs=0.006)
+
+
+def test_neutral_and_open_clutch_windows_never_take_the_same_tick():
+    """The open phases in neutral belong to the windows' kind (engine alone), the slipping ones
+    to the neutral kind: both configured, each engagement still gives the neutral windows it
+    gave alone, and the open phases' idle (no spread) nothing."""
+    bus = simulate_neutral(1.5)
+    both, records = run_neutral(NetTorqueParams(periods=("windows", "neutral")), bus)
+    alone, neutral_only = run_neutral(PARAMS_NEUTRAL, bus)
+    assert [r for r in records if r.kind == "neutral"] == neutral_only
+    open_windows = [r for r in records if r.kind == "windows"]
+    assert len(open_windows) >= NEUTRAL_CYCLES and {r.reason for r in open_windows} == {"no_spread"}
+    assert both.l_win == alone.l_win
+
+
 # ------------------------------------------------------------------ interface
 
 def test_observer_gets_the_configured_value_and_compensated_torque():
@@ -882,7 +984,7 @@ def test_inconsistent_params_are_rejected(kwargs):
 
 
 def test_step_never_raises_on_any_input():
-    est = NetTorqueEstimator(NetTorqueParams(periods=("period1", "period2", "windows")), DRIVELINE, DT_S)
+    est = NetTorqueEstimator(NetTorqueParams(periods=KINDS), DRIVELINE, DT_S)
     inp = TickInputs()
     values = (math.nan, math.inf, -math.inf, 0.0, -1.0, 1e300, 15.0, 3.0, 2.5)
     rng = np.random.default_rng(5)

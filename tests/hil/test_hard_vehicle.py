@@ -14,6 +14,7 @@ import pytest
 
 from clutchd import config as config_mod
 from clutchd import hil, metrics
+from clutchd.core.netorque import NEUTRAL
 from clutchd.sim.scenario import load_scenario, scenario_with
 
 pytestmark = pytest.mark.slow
@@ -52,13 +53,15 @@ def tracking_windows(a) -> list[float]:
     return [metrics.tracking_rms_nm(a, range(k, k + 3)) for k in range(1, n - 1, 3)]
 
 
-def run(seed: int, c: float, method: str = "fused", learn: bool = True):
+def run(seed: int, c: float, method: str = "fused", learn: bool = True, neutral_windows: bool = True):
     sc = scenario_with(load_scenario("idle-slip-hard"), duration_s=DURATION_S, seed=seed,
                        **{"engine_ecu.torque_factor": c})
     cfg = config_mod.Config()
     ctl = cfg.control
+    periods = tuple(k for k in ctl.netorque.periods if neutral_windows or k != NEUTRAL)
     cfg = replace(cfg, control=replace(ctl, observer=replace(ctl.observer, method=method),
-                                       tptm=replace(ctl.tptm, learn=learn)))
+                                       tptm=replace(ctl.tptm, learn=learn),
+                                       netorque=replace(ctl.netorque, periods=periods)))
     services = []
     a = metrics.align(hil.closed_loop(sc, cfg, on_service=services.append))
     return a, services[-1].controller.crosscheck
@@ -72,19 +75,24 @@ def nominal_windows():
 
 @pytest.mark.parametrize("c", [1.5, 0.7])
 def test_a_wrong_engine_torque_map_never_makes_learning_worse_than_the_nominal_map(c, nominal_windows):
-    """Issue 20: with the engine ECU's torque c times the truth and nothing to learn l from at
-    idle, the fused estimate leans on the motor side and learns the right map; with the paper's
-    engine-side observer in use, the cross-check holds the learning it would have done on the
-    wrong estimate, and the tracking stays within 10 % of the nominal map's in every window."""
-    a, crosscheck = run(1, c)
+    """Issue 20, the fastest seed of benchmarks/wrong_map.py: with the engine ECU's torque c times
+    the truth, the torque constant is learned at idle from the neutral windows (within the
+    issue's 3 % of 1/c by the end of the first burst) and the fused estimate leans on the motor
+    side: no window of three engagements tracks worse than the nominal map. With the paper's
+    engine-side observer in use and no neutral windows, l cannot be learned here: the
+    cross-check alone holds the learning it would have done on the wrong estimate, and the
+    tracking stays within 10 % of the nominal map's in every window."""
+    a, _ = run(1, c)
     fused = tracking_windows(a)
+    l_c = a.l_hat[-1] * c
     print(f"\nc = {c}: tracking by three engagements, nothing learned {[round(x, 2) for x in nominal_windows]}, "
-          f"fused {[round(x, 2) for x in fused]}", end="")
+          f"clutchd {[round(x, 2) for x in fused]} (l c {l_c:.4f})", end="")
+    assert abs(l_c - 1.0) <= 0.03
     assert all(x <= y for x, y in zip(fused, nominal_windows))
     assert max(fused[1:]) <= TRACK_LAST_MAX_NM
-    a, crosscheck = run(1, c, method="paper")
+    a, crosscheck = run(1, c, method="paper", neutral_windows=False)
     paper = tracking_windows(a)
-    print(f", paper observer with the cross-check {[round(x, 2) for x in paper]} "
-          f"({crosscheck.episodes} episode(s))")
+    print(f", paper observer with the cross-check alone {[round(x, 2) for x in paper]} "
+          f"({crosscheck.episodes} episode(s), l c {a.l_hat[-1] * c:.4f})")
     assert crosscheck.episodes >= 1 and crosscheck.disagree
     assert all(x <= 1.1 * y for x, y in zip(paper, nominal_windows))

@@ -100,3 +100,10 @@ def hil_baseline(tmp_path_factory):
 def hil_flood(tmp_path_factory):
     """The same session while cangen floods vcan0 with unrelated IDs at full rate."""
     return vcan_hil.run_two_process(tmp_path_factory.mktemp("flood"), flood=True)
+
+
+@pytest.fixture(scope="session")
+def hil_wrong_map(tmp_path_factory):
+    """The session in neutral with the engine ECU reporting 1.5x its torque (issue 20)."""
+    out = tmp_path_factory.mktemp("wrong-map")
+    return vcan_hil.run_two_process(out, scenario=vcan_hil.neutral_scenario(out / "scenario.yaml"), torque_factor=1.5)

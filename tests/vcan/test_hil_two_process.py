@@ -133,3 +133,41 @@ def test_flood_keeps_the_tick_budget(baseline, flooded):
 
 def test_flood_keeps_the_control_figures(flooded):
     assert_control_quality(flooded)
+
+
+# Issue 20 over the kernel's bus: the session in neutral (vcan_hil.neutral_scenario) with the
+# engine ECU reporting 1.5x its torque. Both sides see the clutch, so clutchd learns the torque
+# constant from the neutral windows (core/netorque.py) while the fused estimate leans on the motor
+# side: on simulated time (tests/hil) l c is 1.013 after these 5 engagements, the tracking
+# 2.06 Nm against 12.9 Nm with nothing learned. In real time the skipped ticks cost the windows
+# samples; the bound on l is the issue's 3 % plus the 2 % the five engagements leave unaveraged.
+WRONG_MAP_C = 1.5
+WRONG_MAP_L_REL_TOL = 0.05
+
+
+@pytest.fixture(scope="module")
+def wrong_map(hil_wrong_map):
+    return figures(hil_wrong_map)
+
+
+def test_two_process_hil_with_a_wrong_engine_map_learns_l_and_tracks(wrong_map, tmp_path):
+    from dataclasses import replace
+
+    from clutchd import config as config_mod
+    from clutchd import hil
+    from clutchd.sim.scenario import load_scenario, scenario_with
+
+    a = wrong_map["session"].aligned
+    assert metrics.engagements(a) == ENGAGEMENTS
+    l_c = vcan_hil.last_finite(a.l_hat) * WRONG_MAP_C
+    # the nominal map on the same vehicle, simulated time: nothing learned, nothing uses the engine torque
+    sc = scenario_with(load_scenario(vcan_hil.neutral_scenario(tmp_path / "scenario.yaml")),
+                       **{"engine_ecu.torque_factor": WRONG_MAP_C})
+    cfg = config_mod.Config()
+    cfg = replace(cfg, control=replace(cfg.control, tptm=replace(cfg.control.tptm, learn=False)))
+    nominal = metrics.tracking_rms_nm(metrics.align(hil.closed_loop(sc, cfg)), range(1, ENGAGEMENTS + 1))
+    print(f"c = {WRONG_MAP_C}: l c {l_c:.4f}, tracking {wrong_map['tracking_rms_nm']:.2f} Nm "
+          f"(nominal map {nominal:.2f} Nm)")
+    assert abs(l_c - 1.0) <= WRONG_MAP_L_REL_TOL
+    assert wrong_map["estimate_rms_nm"] <= ESTIMATE_RMS_MAX_NM
+    assert wrong_map["tracking_rms_nm"] <= min(TRACKING_RMS_MAX_NM, 0.5 * nominal)

@@ -30,8 +30,10 @@ from pathlib import Path
 import can
 import cantools
 import numpy as np
+import yaml
 
 from clutchd import metrics
+from clutchd.sim.scenario import SCENARIO_DIR
 from clutchd.sim.truth import NominalTptmParams
 
 CHANNEL = "vcan0"
@@ -205,9 +207,21 @@ class Run:
         return session(self.truth, self.record, self.clutchd_stderr)
 
 
-def run_two_process(out_dir, candump=False, flood=False):
+def neutral_scenario(path):
+    """``SCENARIO`` with the transmission in neutral (the motor held at 0 rpm by the HCU): where
+    both sides of the clutch see it and the engine's torque constant can be learned at idle."""
+    text = (resources.files("clutchd.sim") / SCENARIO_DIR / f"{SCENARIO}.yaml").read_text()
+    sc = yaml.safe_load(text)
+    sc["name"] = f"{SCENARIO}-neutral"
+    sc["idle_slip"].update(neutral=True, motor_speed_rpm=0.0)
+    path.write_text(yaml.safe_dump(sc, sort_keys=False))
+    return path
+
+
+def run_two_process(out_dir, candump=False, flood=False, scenario=SCENARIO, torque_factor=None):
     """clutchd and the virtual vehicle as separate processes on vcan0, in real time, the
-    scenario to its end; optionally candump -l recording everything, cangen flooding."""
+    scenario to its end; optionally candump -l recording everything, cangen flooding, the
+    engine ECU's torque ``torque_factor`` times the truth."""
     out_dir = Path(out_dir)
     procs = Processes()
     try:
@@ -216,8 +230,9 @@ def run_two_process(out_dir, candump=False, flood=False):
         floods = [procs.start(["cangen", CHANNEL, *FLOOD_PACE, "-L", "8", *ids], stdout=subprocess.DEVNULL,
                               preexec_fn=lambda: os.nice(FLOOD_NICE)) for ids in (FLOOD_IDS if flood else ())]
         truth, record = out_dir / "truth.csv", out_dir / "vehicle.log"
-        sim_argv = clutchd_argv("sim", "--scenario", SCENARIO, "--config", write_sim_config(out_dir / "sim.yaml"),
-                                "--record", record, "--truth", truth)
+        sim_argv = clutchd_argv("sim", "--scenario", scenario, "--config", write_sim_config(out_dir / "sim.yaml"),
+                                "--record", record, "--truth", truth,
+                                *(("--torque-factor", torque_factor) if torque_factor is not None else ()))
         packets0, t0 = tx_packets(), time.monotonic()
         sim = procs.start(sim_argv, stdout=subprocess.PIPE, text=True)
         sim_out, _ = sim.communicate(timeout=SIM_TIMEOUT_S)
@@ -339,3 +354,9 @@ def hold_torques_nm(a, engagements):
 
 def finite(x):
     return all(math.isfinite(v) for v in x)
+
+
+def last_finite(x):
+    """The last finite value of ``x`` (a frame's value on the truth grid, NaN before the first)."""
+    x = np.asarray(x, dtype=float)
+    return float(x[np.isfinite(x)][-1])

@@ -202,7 +202,7 @@ class FusedEstimator:
 
     __slots__ = ("model", "w_e", "w_m", "t_ec", "d_e", "d_m", "gain", "settled", "_gains", "coefficients",
                  "_running_rad_s", "_open_ticks", "_open_settle_ticks", "_gap_ticks", "_reinit_ticks",
-                 "_settle_ticks", "_since_start", "_initialised", "_motor_seen", "motor_ok", "both_sides",
+                 "_settle_ticks", "_since_start", "_initialised", "motor_ok", "both_sides",
                  "_speed_max", "_torque_max")
 
     def __init__(self, model: FusedModel, reinit_after_s: float, settle_s: float, speed_abs_max_rad_s: float,
@@ -226,8 +226,7 @@ class FusedEstimator:
         self._gap_ticks = 0
         self._since_start = 0
         self._initialised = False
-        self._motor_seen = False
-        self.motor_ok = False            # this tick used the motor side
+        self.motor_ok = False            # the last valid tick used the motor side
         self.both_sides = False          # this tick's T_ec came from both sides (slipping in neutral)
 
     def step(self, u_e: float, t_m: float, w_e: float, w_m: float, drag_nm: float, open_request: bool,
@@ -250,12 +249,13 @@ class FusedEstimator:
             self.t_ec = u_e + self.d_e
             self._since_start = 0
             self._initialised = True
-        if self._gap_ticks or not self._motor_seen and motor_ok:
+        # after a gap, or the motor side back: start the speeds' states on the measurements
+        if self._gap_ticks or not self.motor_ok and motor_ok:
             self.w_e = w_e
             if motor_ok:
                 self.w_m = w_m
             self._gap_ticks = 0
-        self._motor_seen = self.motor_ok = motor_ok
+        self.motor_ok = motor_ok
         self._open_ticks = self._open_ticks + 1 if open_request else 0
         open_clutch = self._open_ticks > self._open_settle_ticks
         self.both_sides = neutral and motor_ok and not open_clutch

@@ -182,6 +182,20 @@ Departures from the printed paper, and why
   0, c = 0.7 and 1.5: 18 windows accepted (two engine starts per 63 s cycle), l_j c
   0.98-1.02, following the engine map's 2 % relative error (173 s period,
   sim/engine.py) within 0.3 % rms (mean +0.2 %); l_w c 1.005 / 1.004 at the end.
+* Neutral windows (a fourth kind, not in the papers). With the transmission in neutral
+  (GearActual 0: its clutch open) engine, engine clutch and motor are free of the wheels,
+  and N1 plus the motor's balance ``J_m dw_m/dt = T_ec + T_m`` give, whatever the engine
+  clutch does, ``J_e dw_e/dt + J_m dw_m/dt - T_m = l T_e_nom + b``: the clutch torque
+  cancels, and the motor's torque, known to about 1 Nm (its offset goes into b), measures
+  the engine's through both inertias. Idle slip engagements in neutral (the vehicle held)
+  are such windows: the engine's speed controller answers the clutch's load, so T_e_nom
+  spreads over tens of Nm where no period of the papers can run. A window is a maximal run
+  of valid ticks with GearActual 0, no shift, a valid request that is not open (an open
+  clutch is the windows' kind above, whose samples these would repeat) and the engine
+  firing; samples, fit, gates and information are the windows' (``y = J_e slope(w_e) + J_m
+  slope(w_m) - mid(T_m)``), into the same (l_w, I_w). What it leans on: J_m, and the
+  motor's torque gain (a gain error g of the MCU moves l by about g - 1, since T_m is
+  about -T_e while slipping).
 * The torque constant handed on (``torque_constant``, ``step``) is the information-
   weighted mean of the kinds that run (``periods``): the periods' estimate l_periods with
   ``I_p = n_eff / (period_l_sd_rel l_periods)^2``, n_eff = min(n_periods, avg_periods)
@@ -208,7 +222,7 @@ import numpy as np
 
 from clutchd.core.discretize import ticks_covering, zoh
 from clutchd.params import param, require, table
-from clutchd.core.types import MODE_REQ_OPEN, TickInputs
+from clutchd.core.types import GEAR_NEUTRAL, MODE_REQ_OPEN, TickInputs
 
 # GearActual on the bus: 15 = between gears (bus.md, TCU_1).
 GEAR_BETWEEN = 15
@@ -217,8 +231,10 @@ GEAR_BETWEEN = 15
 PERIOD1 = "period1"      # N21: the engine clutch engaging or disengaging
 PERIOD2 = "period2"      # N22: a held gear with the engine pulling
 WINDOWS = "windows"      # open-clutch engine windows (module doc)
-KINDS: tuple[str, ...] = (PERIOD1, PERIOD2, WINDOWS)
-Kind = Literal["period1", "period2", "windows"]
+NEUTRAL = "neutral"      # neutral windows: engine and motor free together (module doc)
+KINDS: tuple[str, ...] = (PERIOD1, PERIOD2, WINDOWS, NEUTRAL)
+WINDOW_KINDS: tuple[str, ...] = (WINDOWS, NEUTRAL)
+Kind = Literal["period1", "period2", "windows", "neutral"]
 
 
 @dataclass(frozen=True)
@@ -264,8 +280,9 @@ class NetTorqueParams:
     """Application periods, open-clutch windows and the torque constant (N11-N22, method.md 5)."""
 
     periods: tuple[Kind, ...] = table(
-        (PERIOD1, WINDOWS),
-        doc="kinds learned from: period1 (N21), period2 (N22), windows (open-clutch engine windows)")
+        (PERIOD1, WINDOWS, NEUTRAL),
+        doc="kinds learned from: period1 (N21), period2 (N22), windows (open-clutch engine windows), "
+            "neutral (the transmission in neutral, the clutch not open)")
     L1_mm: float = param(5.6, 0.0, 100.0, "mm", "period 1 (N21): lower piston position bound")
     L2_mm: float = param(7.1, 0.0, 100.0, "mm", "period 1 (N21): upper piston position bound")
     period1_max_s: float = param(3.0, 0.05, 60.0, "s", "a longer period 1 is discarded")
@@ -366,8 +383,9 @@ class PeriodRecord:
 
 @dataclass(frozen=True)
 class WindowRecord:
-    """One closed open-clutch engine window, accepted or discarded."""
+    """One closed window (open-clutch or neutral), accepted or discarded."""
 
+    kind: str            # WINDOWS | NEUTRAL
     t_start_s: float     # first sample
     t_end_s: float       # last sample
     n_samples: int
@@ -513,15 +531,16 @@ class _Period:
 
 
 class _Window:
-    """The open-clutch window being gathered: running least-squares sums (scalar slots, reused).
+    """The window of one kind being gathered: running least-squares sums (scalar slots, reused).
 
     x and y are summed about the window's first sample (x0, y0), so S_xx - S_x^2/n loses
     no digits to a large mean; z (a derivative) has none."""
 
-    __slots__ = ("held_ticks", "n", "t_start_s", "t_last_s", "x0", "y0",
+    __slots__ = ("kind", "held_ticks", "n", "t_start_s", "t_last_s", "x0", "y0",
                  "sx", "sz", "sy", "sxx", "sxz", "szz", "sxy", "szy", "syy")
 
-    def __init__(self) -> None:
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
         self.held_ticks = 0          # consecutive ticks the window's condition has held
         self.t_start_s = self.t_last_s = self.x0 = self.y0 = 0.0
         self.clear()
@@ -582,7 +601,7 @@ class NetTorqueEstimator:
         p = params
         self.n_accepted: dict[str, int] = {k: 0 for k in p.periods}
         self.n_discarded: dict[str, dict[str, int]] = {
-            k: dict.fromkeys(WINDOW_DISCARD_REASONS if k == WINDOWS else DISCARD_REASONS, 0)
+            k: dict.fromkeys(WINDOW_DISCARD_REASONS if k in WINDOW_KINDS else DISCARD_REASONS, 0)
             for k in p.periods}
         self.last_period: PeriodRecord | None = None
         self.last_window: WindowRecord | None = None
@@ -590,7 +609,7 @@ class NetTorqueEstimator:
 
         self._use_avg = p.observer_uses == "averaged"
         self._periods = tuple(_Period(k) for k in (PERIOD1, PERIOD2) if k in p.periods)
-        self._window = _Window() if WINDOWS in p.periods else None
+        self._windows = tuple(_Window(k) for k in WINDOW_KINDS if k in p.periods)
         self._drag_nm_s_rad = drag_nm_s_rad
         # periods the periods' estimate is worth at most (module doc: the combination)
         self._period_n_eff = p.avg_periods if self._use_avg else (2.0 - p.mu) / p.mu
@@ -655,7 +674,7 @@ class NetTorqueEstimator:
     def _combine(self) -> None:
         """The torque constant handed on: periods and windows weighted by their information."""
         info_p = self.info_periods
-        info_w = self.info_win if self._window is not None else 0.0
+        info_w = self.info_win if self._windows else 0.0
         total = info_p + info_w
         self._l_used = ((info_p * self.l_periods + info_w * self.l_win) / total if total > 0.0
                         else self.l_periods)
@@ -748,14 +767,20 @@ class NetTorqueEstimator:
             if pr.kind == PERIOD1 and pr.state == _ACTIVE and not w_w > p.p1_wheel_speed_min_rad_s:
                 self._spoil(pr, "standstill")
 
-        win = self._window
-        if win is not None:
-            # the engine alone: an open request, the clutch open (piston below L1, or the
-            # measured pressure below win_press_max_bar where the position is missing), the
-            # engine firing
-            if (valid and inp.request_valid and inp.clutch_mode_req == MODE_REQ_OPEN
-                    and w_e > p.win_eng_speed_min_rad_s
-                    and (d_a < p.L1_mm if math.isfinite(d_a) else inp.piston_press_bar < p.win_press_max_bar)):
+        # windows: the engine firing, a valid request, and
+        firing = valid and inp.request_valid and w_e > p.win_eng_speed_min_rad_s
+        for win in self._windows:
+            if win.kind == WINDOWS:
+                # the engine alone: an open request, the clutch open (piston below L1, or the
+                # measured pressure below win_press_max_bar where the position is missing)
+                cond = (firing and inp.clutch_mode_req == MODE_REQ_OPEN
+                        and (d_a < p.L1_mm if math.isfinite(d_a) else inp.piston_press_bar < p.win_press_max_bar))
+            else:
+                # engine and motor free together: the transmission in neutral, the clutch
+                # not open (an open one is the windows' kind)
+                cond = (firing and gear_raw == GEAR_NEUTRAL and shift < 0.5
+                        and inp.clutch_mode_req != MODE_REQ_OPEN)
+            if cond:
                 win.held_ticks += 1
                 if win.held_ticks > self._settle_ticks:
                     self._window_sample(win, inp.t_s)
@@ -907,12 +932,17 @@ class NetTorqueEstimator:
 
     # ------------------------------------------------------------- windows
     def _window_sample(self, win: _Window, t_s: float) -> None:
-        """One sample x = mid(T_e_nom), z = slope(T_e_nom), y = J_e slope(w_e) + b_d (mid(w_e) -
-        mid(w_m)); cut at win_max_s."""
+        """One sample x = mid(T_e_nom), z = slope(T_e_nom) and y, cut at win_max_s: the engine
+        alone, y = J_e slope(w_e) + b_d (mid(w_e) - mid(w_m)); in neutral, both inertias,
+        y = J_e slope(w_e) + J_m slope(w_m) - mid(T_m)."""
         f_we = self._f_we
         f_te = self._f_te
-        win.add(t_s, f_te.mid, f_te.slope,
-                self.driveline.J_e_kgm2 * f_we.slope + self._drag_nm_s_rad * (f_we.mid - self._f_wm.mid))
+        d = self.driveline
+        if win.kind == WINDOWS:
+            y = d.J_e_kgm2 * f_we.slope + self._drag_nm_s_rad * (f_we.mid - self._f_wm.mid)
+        else:
+            y = d.J_e_kgm2 * f_we.slope + d.J_m_kgm2 * self._f_wm.slope - self._f_tm.mid
+        win.add(t_s, f_te.mid, f_te.slope, y)
         if win.n >= self._win_max_ticks:
             self._close_window(win)
 
@@ -947,8 +977,8 @@ class NetTorqueEstimator:
                     self.l_win = min(max(l_win, p.l_min), p.l_max)
                     self.n_windows += 1
                     self._combine()
-        self._count(WINDOWS, reason)
-        self.last_window = WindowRecord(win.t_start_s, win.t_last_s, n, spread, l_fit, offset, lag, l_sd,
+        self._count(win.kind, reason)
+        self.last_window = WindowRecord(win.kind, win.t_start_s, win.t_last_s, n, spread, l_fit, offset, lag, l_sd,
                                         reason == ACCEPTED, reason)
         win.clear()
 

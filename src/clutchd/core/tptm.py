@@ -123,6 +123,7 @@ from typing import Literal
 import numpy as np
 
 from clutchd.core.discretize import ticks_covering, zoh
+from clutchd.core.guard import OutcomeGuard, OutcomeGuardParams
 from clutchd.core.observer import TorqueFilter
 from clutchd.params import param, require, require_increasing, table
 
@@ -316,6 +317,7 @@ class TptmParams:
                                         "tick, then holds (its rate forgotten)")
     independent: IndependentParams = IndependentParams()
     rls: RlsParams = RlsParams()
+    guard: OutcomeGuardParams = OutcomeGuardParams()
 
     def __post_init__(self) -> None:
         require(self.method in ("independent", "rls"), f"method: must be independent or rls, got {self.method!r}")
@@ -541,7 +543,7 @@ class RlsAdapter:
 
     __slots__ = ("fn", "_p", "alpha_min", "alpha_max", "beta_min", "beta_max",
                  "_f_value", "_f_slope", "_q1", "_q2", "alpha", "beta", "p11", "p12", "p22",
-                 "innovation_nm", "s_nm2", "k_alpha", "k_beta")
+                 "phi_nm", "innovation_nm", "s_nm2", "k_alpha", "k_beta")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, make_filter: Callable[[], TorqueFilter], dt_s: float,
                  x: tuple[float, float], p: tuple[tuple[float, float], tuple[float, float]]) -> None:
@@ -556,6 +558,7 @@ class RlsAdapter:
         self._q2 = params.rls.q_beta_bar2_per_s * dt_s
         self.alpha, self.beta = x
         self.p11, self.p12, self.p22 = p[0][0], p[0][1], p[1][1]
+        self.phi_nm = 0.0
         self.innovation_nm = 0.0
         self.s_nm2 = 0.0
         self.k_alpha = 0.0
@@ -569,7 +572,7 @@ class RlsAdapter:
         """One tick; returns True if x was updated. ``friction_factor`` as for the independent method."""
         f_z, df_z = self.fn.value_and_slope(p_a_bar - self.beta)
         # W21 aligned: dg/dalpha = phi_mu F[f_n(p - beta)], dg/dbeta = -alpha phi_mu F[f_n'(p - beta)]
-        h1 = friction_factor * self._f_value.step(f_z)
+        h1 = self.phi_nm = friction_factor * self._f_value.step(f_z)
         h2 = -self.alpha * friction_factor * self._f_slope.step(df_z)
         if not data_ok or (h1 == 0.0 and h2 == 0.0):
             return False
@@ -697,7 +700,7 @@ class TptmAdaptation:
     """Both adapters on one actuator model; ``alpha``/``beta`` are those of the selected method."""
 
     __slots__ = ("fn", "actuator", "independent", "rls", "use_rls", "_learn", "friction_factor", "alpha", "beta",
-                 "active", "oil_temp_degc", "_beta_per_k", "_temp_ref_degc",
+                 "active", "oil_temp_degc", "_beta_per_k", "_temp_ref_degc", "guard", "_f_nominal",
                  "implausible", "_reverse_max_nm", "_capacity_gain", "_capacity_shift_bar", "_capacity_margin_nm")
 
     def __init__(self, params: TptmParams, fn: MonotoneMap, make_filter: Callable[[], TorqueFilter], dt_s: float,
@@ -709,6 +712,9 @@ class TptmAdaptation:
         self.independent = IndependentAdapter(params, fn, make_filter, dt_s, alpha, beta, lambda_bar, delta_bar,
                                               n_delta, m_lambda)
         self.rls = RlsAdapter(params, fn, make_filter, dt_s, rls_x, rls_p)
+        # the nominal map's prediction, aligned like the adapters' regressors (guard.py)
+        self.guard = OutcomeGuard(params.guard)
+        self._f_nominal = make_filter()
         self.use_rls = params.method == "rls"
         self._learn = params.learn
         self.friction_factor = 1.0
@@ -752,15 +758,34 @@ class TptmAdaptation:
                 p_a - self._capacity_shift_bar) + self._capacity_margin_nm):
             self.implausible += 1
             data_ok = False
-        independent_active = self.independent.step(p_a, torque_nm, data_ok, friction_factor)
-        rls_active = self.rls.step(p_a, torque_nm, data_ok, friction_factor)
+        # the nominal map's prediction phi_mu F[f_n(A[p_t] - beta_T)] (guard.py), every tick (a filter)
+        nominal_nm = friction_factor * self._f_nominal.step(self.fn.value(p_a - self.nominal_beta_bar()))
+        selected = self.rls if self.use_rls else self.independent
+        alpha_before = selected.alpha
+        learn = data_ok and not self.guard.held
+        independent_active = self.independent.step(p_a, torque_nm, learn, friction_factor)
+        rls_active = self.rls.step(p_a, torque_nm, learn, friction_factor)
+        if data_ok:
+            # the learned map's prediction with this tick's regressor and the alpha it was made with
+            self.guard.sample(torque_nm, alpha_before * selected.phi_nm, nominal_nm)
         self.friction_factor = friction_factor
         self.active = rls_active if self.use_rls else independent_active
         self._select()
 
     def end_engagement(self) -> None:
+        """W26-W28 for the independent method, then the guard: a held engagement pulls both
+        adapters' maps the guard's share of the way back to nominal."""
         self.independent.end_engagement()
+        if self.guard.end_engagement():
+            share, beta_t = self.guard.pull, self.nominal_beta_bar()
+            for adapter in (self.independent, self.rls):
+                adapter.alpha += share * (1.0 - adapter.alpha)
+                adapter.shift_beta(share * (beta_t - adapter.beta))
         self._select()
+
+    def nominal_beta_bar(self) -> float:
+        """beta_T: the nominal map's shift at the current oil temperature (the touch point's drift)."""
+        return self._beta_per_k * (self.oil_temp_degc - self._temp_ref_degc)
 
     def at_reference(self, pressure_bar: float) -> float:
         """A learned pressure (beta, lambda, delta) moved from the current oil temperature to
