@@ -349,7 +349,7 @@ class FrameCodec:
     ignored: values are always numeric. Multiplexed signals are rejected.
     """
 
-    __slots__ = ("name", "key", "length", "names", "ranges", "decode", "encode")
+    __slots__ = ("name", "key", "length", "names", "ranges", "fields", "decode", "encode")
 
     def __init__(self, message: Message, names: Sequence[str] | None = None) -> None:
         if names is None:
@@ -384,6 +384,9 @@ class FrameCodec:
                                  signal.length if signal.conversion.is_float else 0))
             encode_fields.append(_EncodeField(bits, scale, offset, signal.conversion.is_float, raw_lo, raw_hi,
                                        f"{message.name}.{signal.name}"))
+        # per name: where its bits sit and how they scale, the table ``decode`` is compiled from
+        # (read by ``replay.batch``, which decodes whole arrays of payloads the same way)
+        self.fields: tuple[_Field, ...] = tuple(fields)
         self.decode: Callable[[bytes], list[float]] = _compile_decoder(message.name, fields, message.length)
         # encode(values): the payload for one value per name, unused bits 0; a non-finite value
         # or one that does not fit raises ValueError (``OutputPacker`` clamps beforehand)

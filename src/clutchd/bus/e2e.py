@@ -49,6 +49,9 @@ def _crc8_table(poly: int) -> bytes:
 
 
 _J1850_TABLE = _crc8_table(CRC8_J1850_POLY)
+J1850_TABLE = _J1850_TABLE
+"""The byte-wise register table: ``state = J1850_TABLE[state ^ byte]`` (``replay.batch``
+runs it over whole columns of payload bytes)."""
 
 
 def _crc8_update(state: int, data: bytes) -> int:
@@ -140,7 +143,7 @@ def e2e_signal_names(frame: str, counter_signal: str = "", crc_signal: str = "")
 class Protection:
     """J1850 counter + CRC of one frame, compiled once (constant ID prefix folded in)."""
 
-    __slots__ = ("frame_id", "length", "counter", "crc", "compute_crc", "check", "_keep_mask", "_clear_mask",
+    __slots__ = ("frame_id", "length", "counter", "crc", "compute_crc", "check", "seed", "_keep_mask", "_clear_mask",
                  "_counter_bits", "_crc_bits")
 
     def __init__(self, frame_id: int, length: int, counter: BitField, crc: BitField) -> None:
@@ -153,6 +156,7 @@ class Protection:
         self.crc = crc
         # The two ID bytes are the same for every frame: run the register over them once.
         seed = _crc8_update(CRC8_J1850_INIT, (frame_id & 0xFFFF).to_bytes(2, "little"))
+        self.seed = seed
         all_bits = (1 << (8 * length)) - 1
         self._keep_mask = all_bits & ~crc.bits_le(crc.mask)
         # compute_crc(data): CRC of bus.md over the ID and ``data`` with the CRC bits zeroed;
@@ -179,6 +183,11 @@ class Protection:
         return cls(message.frame_id, message.length,
                    BitField(by_name[counter_name], message.length),
                    BitField(by_name[crc_name], message.length))
+
+    @property
+    def keep_mask(self) -> int:
+        """The payload bits the CRC covers (all but the CRC field's), as a little-endian integer."""
+        return self._keep_mask
 
     def protect(self, data: bytes, counter: int) -> bytes:
         """``data`` with ``counter`` and the matching CRC written into their fields."""

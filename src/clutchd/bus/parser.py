@@ -220,6 +220,12 @@ class InputParser:
         # update(t_s, arbitration_id, data): generated for this plan (``_compile_update``)
         self.update = self._compile_update()
 
+    @property
+    def frame_states(self) -> tuple[_FrameState, ...]:
+        """The state of each mapped frame, in ``plan.rx_frames`` order (read and written back by
+        ``replay.batch``, which runs ``update``'s rules over whole arrays of frames)."""
+        return self._frames
+
     # ------------------------------------------------------------ per frame
 
     def _compile_update(self) -> Callable[[float, int, bytes], None]:

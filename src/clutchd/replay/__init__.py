@@ -7,13 +7,16 @@ The package, one job per module (each module's docstring has the details):
     csvsink.py    the CSV: columns, units, a tick's row, formatting and writing
     stages.py     one log file into its outputs, in this process or in stages beside
                   helper processes (reading + parser, CSV formatting)
+    batch.py      the frontend over numpy arrays (the default for files): a chunk of
+                  frames decoded, E2E-checked and sampled at the ticks at once, the
+                  same ticks and state as Replayer.feed
     summary.py    what one log's replay reports: its result, the inputs it lacked,
                   a few lines on stdout, the plot
     cli.py        the ``clutchd replay`` command: arguments, several logs as one
                   vehicle history or independent
 
 Imports go one way: a module imports only modules after it in cli, stages,
-summary, timeline, csvsink. The names below are the package's interface
+batch, summary, timeline, csvsink. The names below are the package's interface
 (``from clutchd import replay``); they are bound here once, so a test patches a
 name in the module that uses it (``replay.stages.idle_cores``), not here.
 """

@@ -52,7 +52,8 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser("replay", help="replay CAN logs through clutchd (open loop), to CSV",
                               description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("logs", nargs="+", metavar="LOG", help="candump -l .log, .asc or .blf (or .gz of one)")
-    p.add_argument("--config", metavar="FILE", help="YAML config (default: the embedded virtual-vehicle config)")
+    p.add_argument("--config", metavar="FILE", action="append",
+                   help="YAML config; repeat to merge several in order, later keys win (default: the embedded one)")
     p.add_argument("--out", metavar="DIR", default="clutchd-replay", help="output folder (default: %(default)s)")
     p.add_argument("--plot", action="store_true", help="also write <log>.png (needs the 'plot' extra: matplotlib)")
     p.add_argument("--state", metavar="FILE", help="start from these learned values (default: nominal)")
@@ -63,6 +64,9 @@ def add_subparser(subparsers: Any) -> argparse.ArgumentParser:
                    help="only frames of this channel: candump name (can0); in ASC/BLF can0 is channel 0")
     p.add_argument("--own-command", action="store_true",
                    help="ignore the log's CCU_1: learn from clutchd's own command (a log of clutchd itself)")
+    p.add_argument("--frontend", choices=("batch", "per-frame"), default="batch",
+                   help="decode, check and sample the frames over numpy arrays a chunk at a time (batch), or "
+                        "frame by frame as live (per-frame); the same CSV and summary (default: %(default)s)")
     p.add_argument("--max-gap", type=float, default=DEFAULT_MAX_GAP_S, metavar="S",
                    help="a jump in time larger than this is a gap or a corrupt timestamp (default: %(default)s)")
     p.add_argument("--jobs", type=int, default=0, metavar="N",
@@ -117,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
         _say(f"inputs not mapped, empty in the CSV: {', '.join(plan.unmapped_inputs)}"
              + (f"; estimates left empty: {', '.join(outs)}" if outs else ""))
     options = Options(out_dir=Path(args.out), channel=args.channel, max_gap_s=args.max_gap, plot=args.plot,
-                      progress=sys.stderr.isatty(), log_command=not args.own_command)
+                      progress=sys.stderr.isatty(), log_command=not args.own_command,
+                      frontend=getattr(args, "frontend", "batch"))
     names = out_names(args.logs)
     if args.plot:
         try:

@@ -162,6 +162,12 @@ class CsvSink:
         if len(self._rows) >= ROWS_PER_WRITE:
             self.flush()
 
+    def extend(self, rows: Sequence[Row]) -> None:
+        """``add`` of each of ``rows``; the same bytes."""
+        self._rows.extend(rows)
+        if len(self._rows) >= ROWS_PER_WRITE:
+            self.flush()
+
     def flush(self) -> None:
         if not self._rows:
             return

@@ -10,10 +10,18 @@ log and runs the timeline and the parser (``Pipeline.sample``), this process
 runs the control core and the gate (``Pipeline.control``) on the inputs the
 child sampled, sent over in batches, and a third formats the CSV
 (``CsvSink``). The same ticks in the same order: the same CSV, byte for byte.
+
+Frontend. By default the frames are decoded, checked and sampled over numpy
+arrays a chunk at a time (``batch.BatchFeeder``), in this process or in the
+frontend child; ``Options.frontend="per-frame"`` (``--frontend per-frame``)
+feeds them one by one to ``Replayer.feed`` as before. Both give the same ticks,
+CSV and summary (``tests/replay/test_replay_batch.py``); the control core is the
+same ``Pipeline.control`` either way.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -21,6 +29,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TextIO
@@ -29,6 +38,7 @@ from clutchd import logio
 from clutchd.bus.dbcmap import Plan
 from clutchd.config import Config
 from clutchd.core.learned import LearnedState
+from clutchd.replay.batch import STAGED_CHUNK_FRAMES, BatchFeeder
 from clutchd.replay.csvsink import CSV_UNITS, CsvSink
 from clutchd.replay.summary import LogResult, missing_inputs, plot_csv
 from clutchd.replay.timeline import (DEFAULT_MAX_GAP_S, AppliedPressureTap, Replayer, applied_pressure_tap,
@@ -57,6 +67,10 @@ class Options:
     # core ("Processes" in the module doc): "auto" = for logs of PARALLEL_MIN_BYTES or more
     # while a core is free (use_helpers)
     helpers: Literal["auto", "always", "never"] = "auto"
+    # the frontend (timeline, decode, E2E, validity, sampling): "batch" over numpy arrays a chunk
+    # of frames at a time (``batch.BatchFeeder``), or "per-frame" (``Replayer.feed``); the same
+    # ticks, CSV and summary either way
+    frontend: Literal["batch", "per-frame"] = "batch"
 
 
 class Progress:
@@ -149,14 +163,19 @@ def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState 
                 frontend, interrupted = _replay_in_stages(path, cfg, plan, tap, options, replayer, report,
                                                           progress)
             else:
-                try:
-                    for batch in logio.read_log(path, used_keys(plan, tap), options.channel, report,
-                                                options.engine):
-                        replayer.feed(batch)
-                        progress.update(report.bytes_read, report.bytes_total, replayer.last_tick_s)
-                except KeyboardInterrupt:
-                    interrupted = True
-                replayer.finish(interrupted)
+                feeder = _feeder(replayer, replayer.control_batch, options)
+                with _ctrl_c_between_batches(options.frontend == "batch") as interrupts:
+                    try:
+                        for batch in logio.read_log(path, used_keys(plan, tap), options.channel, report,
+                                                    options.engine):
+                            feeder.feed(batch)
+                            progress.update(report.bytes_read, report.bytes_total, replayer.last_tick_s)
+                            if interrupts:
+                                break
+                    except KeyboardInterrupt:
+                        interrupted = True
+                    interrupted = interrupted or bool(interrupts)
+                    feeder.finish(interrupted)
         finally:
             progress.close()
     finally:
@@ -181,6 +200,36 @@ def replay_log(path: str | Path, cfg: Config, plan: Plan, learned: LearnedState 
         f.write("\n")
     return LogResult(str(path), summary, replayer.pipeline.learned_state(), interrupted, channel=options.channel,
                      replayed=not report.unreadable and summary["ticks"] > 0)
+
+
+@contextlib.contextmanager
+def _ctrl_c_between_batches(defer: bool) -> Iterator[list[int]]:
+    """With ``defer`` (and in the main thread), a first Ctrl-C only lands in the list yielded,
+    for the reading loop to stop at its next batch: a chunk of the batch frontend runs its
+    ticks whole, so that the CSV and the summary end at the same tick. A second Ctrl-C
+    interrupts at once."""
+    interrupts: list[int] = []
+    if not defer or threading.current_thread() is not threading.main_thread():
+        yield interrupts
+        return
+
+    def first_then_raise(signum: int, _: Any) -> None:
+        if interrupts:
+            raise KeyboardInterrupt
+        interrupts.append(signum)
+
+    previous = signal.signal(signal.SIGINT, first_then_raise)
+    try:
+        yield interrupts
+    finally:
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+
+
+def _feeder(replayer: Replayer, emit: Callable[[list[tuple[Any, ...]]], None],
+            options: Options, chunk_frames: int | None = None) -> Replayer | BatchFeeder:
+    """What takes the frames of ``replayer``: a ``BatchFeeder`` (``emit`` gets its ticks,
+    ``chunk_frames`` at a time) or, with ``frontend="per-frame"``, the Replayer itself."""
+    return BatchFeeder(replayer, emit, chunk_frames) if options.frontend == "batch" else replayer
 
 
 def _replay_in_stages(path: str | Path, cfg: Config, plan: Plan, tap: AppliedPressureTap | None,
@@ -251,13 +300,14 @@ def _frontend_child(sender: Any, path: str | Path, cfg: Config, plan: Plan, tap:
     append = ticks.append
     frontend = Replayer(cfg, plan, None, tap, None, max_gap_s=options.max_gap_s,
                         forward=lambda t_s, inp: append(pack_inputs(inp)))
+    feeder = _feeder(frontend, ticks.extend, options, STAGED_CHUNK_FRAMES)
     try:
         for batch in logio.read_log(path, used_keys(plan, tap), options.channel, report, options.engine):
-            frontend.feed(batch)
+            feeder.feed(batch)
             if len(ticks) >= TICKS_PER_BATCH:
                 sender.send(("ticks", ticks, frontend.frontend_summary(), report))
                 ticks.clear()
-        frontend.finish()
+        feeder.finish()
         sender.send(("done", ticks, frontend.frontend_summary(), report))
     except BrokenPipeError:
         pass                                        # the parent stopped reading (Ctrl-C)

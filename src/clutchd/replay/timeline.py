@@ -203,8 +203,9 @@ class Replayer:
                  tick_origin_s: float | None = None, max_gap_s: float = DEFAULT_MAX_GAP_S,
                  on_tick: Callable[[float, TickInputs, TickOutputs], None] | None = None,
                  forward: Callable[[float, TickInputs], None] | None = None) -> None:
-        self.pipeline = Pipeline(tap.extend(plan) if tap is not None else plan, cfg.validity, cfg.control,
-                                 cfg.loop.period_s, learned)
+        # the plan the parser runs: the mapped inputs, and the applied pressure's frame if tapped
+        self.plan = tap.extend(plan) if tap is not None else plan
+        self.pipeline = Pipeline(self.plan, cfg.validity, cfg.control, cfg.loop.period_s, learned)
         self.dt_s = cfg.loop.period_s
         self.dt_us = round(cfg.loop.period_s * US_PER_S)
         self.gap_us = round(max_gap_s * US_PER_S)
@@ -366,12 +367,32 @@ class Replayer:
             self.on_tick(t_s, inp, out)
 
     def control_batch(self, ticks: Iterable[tuple[Any, ...]]) -> None:
-        """``control`` of ticks sampled elsewhere, each the ``pack_inputs`` tuple of its inputs."""
+        """``control`` of ticks sampled elsewhere, each the ``pack_inputs`` tuple of its inputs.
+
+        Without an ``on_tick`` hook, ``control``'s body inlined (the same calls, their
+        bound methods looked up once, the rows handed to the CSV at the end): per tick only
+        ``Pipeline.control`` and the row are left around the core."""
         inp = self.pipeline.inputs
-        control = self.control
+        if self.on_tick is not None:
+            control = self.control
+            for values in ticks:
+                load_inputs(inp, values)
+                control(values[0], inp)
+            return
+        step = self.pipeline.control
+        if self._csv is None:
+            for values in ticks:
+                load_inputs(inp, values)
+                step()
+            return
+        rows: list[tuple[Any, ...]] = []
+        append = rows.append
         for values in ticks:
             load_inputs(inp, values)
-            control(values[0], inp)
+            out = step()
+            applied = inp.applied_target_pressure_bar   # as in ``control``
+            append(csv_row(values[0], out, inp, applied if applied == applied else out.target_pressure_bar))
+        self._csv.extend(rows)
 
     def finish(self, interrupted: bool = False) -> None:
         """Run the ticks up to and including the last frame (unless interrupted)."""
