@@ -12,6 +12,7 @@
 # control:  the functional core: observer (W8-W13), slip detection (W14-W16), TPTM adaptation
 #           (W17-W36), feedforward (W37-W39), output gate, fallback, net torque (N7-N22), driveline
 # state:    learned-values file and save interval
+# diag:     UDS on ISO-TP (IDs, timing, SecurityAccess) and the fault memory (DTCs)
 can:
   interface: virtual
   channel: clutchd
@@ -463,3 +464,34 @@ supervision:
   healthy_after_ticks: 50
   watchdog_bus_grace_s: 10.0
   config_writable_by_others: refuse
+diag:
+  # UDS (ISO 14229-1) on ISO-TP (ISO 15765-2, normal addressing, 11-bit IDs); `clutchd diag`
+  # is the tester. The fault memory is saved beside the learned values (<state>.dtc.json)
+  # unless fault_memory_path names a file.
+  enabled: true
+  request_id: 0x7E5
+  response_id: 0x7ED
+  functional_id: 0x7DF
+  isotp_block_size: 8
+  isotp_stmin_ms: 0
+  isotp_padding: 0xCC
+  isotp_timeout_ms: 1000
+  p2_server_ms: 50
+  p2_star_server_ms: 5000
+  s3_server_s: 5.0
+  # per-vehicle secret of SecurityAccess (hex): CHANGE IT on a real vehicle
+  security_secret: 636c75746368642d7669727475616c
+  security_max_attempts: 3
+  security_delay_s: 10.0
+  max_request_bytes: 4095
+  max_dids_per_request: 16
+  requests_per_s_max: 100.0
+  reset_max_pressure_bar: 0.5
+  fault_memory_path: ''
+  debounce_ticks: 10
+  event_debounce_ticks: 1
+  event_pass_ticks: 10
+  aging_cycles: 40
+  max_records: 16
+  monitor_start_delay_s: 1.0
+  save_min_interval_s: 1.0

@@ -21,6 +21,8 @@ from clutchd.configload import ConfigError
 log = logging.getLogger("clutchd")
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE = 0, 1, 2
+CONFIG_HELP = ("YAML config; repeat to merge several in order, later keys win, e.g. --config vehicle.yaml "
+               "--config calibration.yaml (default: the embedded virtual-vehicle config)")
 
 
 def parse_bus(spec: str) -> dict:
@@ -65,12 +67,22 @@ def cmd_run(args) -> int:
     except Exception as exc:  # python-can raises driver-specific types
         print(f"clutchd: cannot open CAN bus {cfg.can}: {exc}", file=sys.stderr)
         return EXIT_RUNTIME
+    from clutchd.diag.shell import prepare as prepare_diag
+
+    try:
+        diag = prepare_diag(cfg, state_path)     # fault memory, UDS server's bus (diag/shell.py)
+    except PermissionError as exc:
+        bus.shutdown()
+        print(f"clutchd: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     clock = MonotonicClock()
-    service = Service(cfg, plan, bus, clock, state_path=state_path, learned=learned, notify=SdNotify())
+    service = Service(cfg, plan, bus, clock, state_path=state_path, learned=learned, notify=SdNotify(), **diag)
     try:
         code = asyncio.run(_run_for(service, args.duration))
     finally:
         bus.shutdown()
+        if diag.get("diag_bus") is not None:
+            diag["diag_bus"].shutdown()
         clock.close()
     log.info("stopped: %s", service.status_line())
     return code
@@ -84,12 +96,16 @@ async def _run_for(service, duration_s: float | None) -> int:
 
 # -- clutchd check-config ---------------------------------------------------------------------
 def cmd_check_config(args) -> int:
-    cfg = config_mod.load(args.file)
+    files = list(args.file) + list(args.config)
+    if not files:
+        print("clutchd check-config: give at least one FILE (or --config FILE)", file=sys.stderr)
+        return EXIT_USAGE
+    cfg = config_mod.load(files)
     _, problems = config_mod.compile(cfg)
     for p in problems:
         print(f"warning: DBC: {p}", file=sys.stderr)
     print(yaml.safe_dump(config_mod.effective(cfg), sort_keys=False), end="")
-    print(f"{args.file}: OK", file=sys.stderr)
+    print(f"{' + '.join(files)}: OK", file=sys.stderr)
     return EXIT_OK
 
 
@@ -170,14 +186,15 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run the controller on a CAN bus (the daemon)",
                        description="Run clutchd on the bus in the config's `can:` section (or --bus). "
                                    "Stops cleanly on SIGTERM/SIGINT, saving the learned values.")
-    r.add_argument("--config", metavar="FILE", help="YAML config (default: the embedded virtual-vehicle config)")
+    r.add_argument("--config", metavar="FILE", action="append", help=CONFIG_HELP)
     r.add_argument("--state", metavar="FILE", help="learned-values file (default: state.path of the config)")
     r.add_argument("--bus", type=parse_bus, metavar="IFACE:CHANNEL", help="override can: (e.g. socketcan:vcan0)")
     r.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     r.set_defaults(func=cmd_run)
 
-    c = sub.add_parser("check-config", help="validate a config file and print the effective config")
-    c.add_argument("file", metavar="FILE")
+    c = sub.add_parser("check-config", help="validate config files (merged in order) and print the effective config")
+    c.add_argument("file", metavar="FILE", nargs="*", help="YAML config files, merged in order (later keys win)")
+    c.add_argument("--config", metavar="FILE", action="append", default=[], help="one more, after the FILEs")
     c.set_defaults(func=cmd_check_config)
 
     d = sub.add_parser("demo", help="clutchd against the virtual vehicle, in-process, faster than real time",
@@ -206,6 +223,15 @@ def build_parser() -> argparse.ArgumentParser:
     from clutchd import replay
 
     replay.add_subparser(sub)
+    from clutchd import calibrate
+
+    calibrate.add_subparser(sub)
+    from clutchd.fleet import cli as fleet_cli   # imports dask only when run
+
+    fleet_cli.add_subparser(sub)
+    from clutchd.diag import tester as diag_tester   # imports udsoncan only when run
+
+    diag_tester.add_subparser(sub)
     return p
 
 

@@ -10,8 +10,12 @@ Sections (each a dataclass owned by the module that uses it):
     control   every parameter of the functional core (observer, slip, TPTM, feedforward,
               gate, fallback, net torque, driveline)
     state     where and how often the learned values are saved
+    diag      UDS on ISO-TP (IDs, timing, security) and the fault memory (diag/config.py)
 
-``load(path)`` raises ``ConfigError`` with ``file:line: key.path: message``; the
+``load(path)`` raises ``ConfigError`` with ``file:line: key.path: message``;
+``load([a, b, ...])`` merges several files in order, later keys winning
+(``configload``: sections key by key, other values whole), validated once after
+the merge, an error naming the file and line of the key that won. The
 DBC and the mapping are checked together by ``compile(cfg)`` at start-up, so a
 mapped name missing from the DBC also stops start-up with the key that names it.
 The defaults describe the shipped virtual vehicle; ``config/clutchd.yaml`` spells
@@ -22,17 +26,18 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from importlib import resources
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import can
-import yaml
 
 from clutchd.bus.codec import load_database
 from clutchd.bus.dbcmap import MappingConfig, MappingError, compile_plan
 from clutchd.bus.parser import ValidityParams
-from clutchd.configload import ConfigError, compose_file, load_dataclass, to_plain
+from clutchd.configload import ConfigError, compose_merged, load_dataclass, node_at, paths_of, to_plain, where
 from clutchd.core.controller import ControllerParams
+from clutchd.diag.config import DiagConfig, id_conflict
 from clutchd.params import param, require
 
 PKG_PREFIX = "pkg:"  # a DBC path "pkg:NAME" is a DBC shipped inside the clutchd package
@@ -103,7 +108,9 @@ class Config:
     control: ControllerParams = field(default_factory=ControllerParams)
     state: StateConfig = field(default_factory=StateConfig)
     supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
-    source: str = field(default="<defaults>", compare=False)
+    diag: DiagConfig = field(default_factory=DiagConfig)          # UDS server, fault memory (diag/)
+    source: str = field(default="<defaults>", compare=False)     # the (last) file loaded
+    sources: tuple[str, ...] = field(default=(), compare=False)  # every file loaded, in merge order
 
 
 def default_config_path() -> Path:
@@ -112,19 +119,24 @@ def default_config_path() -> Path:
 
 def _check_can(cfg: Config) -> None:
     interface = cfg.can.get("interface")
-    line = _line_of(cfg, ("can", "interface")) or _line_of(cfg, ("can",))
+    source, line = _where_key(cfg, ("can", "interface"))
+    if line is None:
+        source, line = _where_key(cfg, ("can",))
     if not isinstance(interface, str):
-        raise ConfigError(cfg.source, line, "can.interface", "required: a python-can interface name")
+        raise ConfigError(source, line, "can.interface", "required: a python-can interface name")
     if interface not in can.interfaces.VALID_INTERFACES:
-        raise ConfigError(cfg.source, line, "can.interface",
+        raise ConfigError(source, line, "can.interface",
                           f"{interface!r} is not a python-can interface "
                           f"(known: {', '.join(sorted(can.interfaces.VALID_INTERFACES))})")
 
 
-def load(path: str | Path | None = None) -> Config:
-    """Load and validate a config file (None: the embedded default)."""
-    path = Path(path) if path is not None else default_config_path()
-    cfg = replace(load_dataclass(Config, path), source=str(path))
+def load(path: str | Path | Sequence[str | Path] | None = None) -> Config:
+    """Load and validate a config file, or several merged in order (later keys win), validated
+    after the merge (None or an empty list: the embedded default)."""
+    paths = paths_of(path) if path is not None else []
+    if not paths:
+        paths = [default_config_path()]
+    cfg = replace(load_dataclass(Config, paths), source=str(paths[-1]), sources=tuple(map(str, paths)))
     _check_can(cfg)
     return cfg
 
@@ -137,7 +149,9 @@ def with_can(cfg: Config, can_kwargs: dict[str, Any]) -> Config:
 
 
 def resolve_dbc_paths(cfg: Config) -> list[str]:
-    base = Path(cfg.source).parent if cfg.source != "<defaults>" else Path.cwd()
+    """The DBC files, a relative path against the folder of the config file that names it."""
+    source, line = _where_key(cfg, ("dbc", "files"))
+    base = Path(source).parent if source != "<defaults>" else Path.cwd()
     out = []
     for i, name in enumerate(cfg.dbc.files):
         if name.startswith(PKG_PREFIX):
@@ -145,29 +159,23 @@ def resolve_dbc_paths(cfg: Config) -> list[str]:
         else:
             p = Path(name) if Path(name).is_absolute() else base / name
         if not p.is_file():
-            raise ConfigError(cfg.source, _line_of(cfg, ("dbc", "files")), f"dbc.files[{i}]",
-                              f"DBC file not found: {p}")
+            raise ConfigError(source, line, f"dbc.files[{i}]", f"DBC file not found: {p}")
         out.append(str(p))
     return out
 
 
-def _line_of(cfg: Config, keys: tuple[str, ...]) -> int | None:
-    """The line of a key path in the source file (for errors found after loading)."""
+def _where_key(cfg: Config, keys: tuple[str, ...]) -> tuple[str, int | None]:
+    """(file, line) of the value of a key path in the merged config files (for errors found
+    after loading): the deepest key of the path that is there; (``cfg.source``, None) if none."""
     try:
-        node = compose_file(cfg.source)
+        root = compose_merged(Config, cfg.sources or ((cfg.source,) if cfg.source != "<defaults>" else ()))
     except ConfigError:
-        return None
-    line = None
-    for key in keys:
-        if not isinstance(node, yaml.MappingNode):
-            return line
-        for knode, vnode in node.value:
-            if getattr(knode, "value", None) == key:
-                line, node = vnode.start_mark.line + 1, vnode
-                break
-        else:
-            return line
-    return line
+        return cfg.source, None
+    for depth in range(len(keys), 0, -1):
+        node = node_at(root, keys[:depth])
+        if node is not None:
+            return where(node, cfg.source)
+    return cfg.source, None
 
 
 def compile(cfg: Config):
@@ -176,19 +184,30 @@ def compile(cfg: Config):
     try:
         db, problems = load_database(files, cfg.dbc.strict)
     except Exception as exc:  # cantools raises many types for a broken DBC
-        raise ConfigError(cfg.source, _line_of(cfg, ("dbc", "files")), "dbc.files",
-                          f"cannot load DBC: {exc}") from None
+        raise ConfigError(*_where_key(cfg, ("dbc", "files")), "dbc.files", f"cannot load DBC: {exc}") from None
     try:
         plan = compile_plan(db, cfg.mapping)
     except MappingError as exc:
         # The message starts with the config key it is about ("mapping.inputs.x.signal: ...").
         key = str(exc).split(":", 1)[0]
-        raise ConfigError(cfg.source, _line_of(cfg, tuple(key.split("."))), "", str(exc)) from None
+        raise ConfigError(*_where_key(cfg, tuple(key.split("."))), "", str(exc)) from None
+    conflict = id_conflict(cfg.diag, {m.frame_id: m.name for m in db.messages if not m.is_extended_frame})
+    if conflict is not None:
+        raise ConfigError(*_where_key(cfg, tuple(conflict[0].split("."))), *conflict)
     return plan, problems
 
 
+REDACTED = "<redacted>"
+SECRET_KEYS = (("diag", "security_secret"),)     # never printed: whoever knows it may reset the adaptation
+
+
 def effective(cfg: Config) -> dict[str, Any]:
-    """The effective configuration as plain data (``clutchd check-config`` prints it)."""
+    """The effective configuration as plain data (``clutchd check-config`` prints it), secrets
+    redacted (``SECRET_KEYS``)."""
     d = to_plain(cfg)
     d.pop("source", None)
+    d.pop("sources", None)
+    for section, key in SECRET_KEYS:
+        if isinstance(d.get(section), dict) and key in d[section]:
+            d[section][key] = REDACTED
     return d

@@ -150,3 +150,21 @@ def load_json(path: Path) -> tuple[dict[str, Any] | None, str | None]:
     if not isinstance(data, dict):
         return None, f"{path}: expected a JSON object, got {type(data).__name__}"
     return data, None
+
+
+def reject(path: Path, reason: str) -> str:
+    """Set a file whose content was refused aside (``quarantine``); the reason, saying where it went."""
+    kept = quarantine(path)
+    return f"{path}: {reason}" + (f"; kept as {kept}" if kept else "")
+
+
+def load_json_kept(path: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """``load_json`` after removing a killed save's temporaries; a file it cannot use is set aside
+    (``quarantine``) and the reason says where. (None, None): no file."""
+    remove_stale_temps(path)
+    data, reason = load_json(path)
+    if data is None and reason is not None:
+        kept = quarantine(path)
+        reason += f"; kept as {kept}" if kept else ""
+    return data, reason
+

@@ -13,7 +13,12 @@ One tick, in a fixed order (openpilot ``Controls.step``):
     4. publish   pack CCU_1 + CCU_2 (CCU_3 every ``ccu3_every`` ticks) and send;
                  a failed send drops this tick's frame (a late pressure command is
                  worse than none)
-    5. account   lateness, skipped ticks, watchdog, STATUS, periodic state save
+    5. account   lateness, skipped ticks, watchdog, STATUS, periodic state save; the fault
+                 memory steps on this tick's fault detection (diag/shell.py: DTCs)
+
+Diagnostics (``diag`` section, diag/): a UDS server on ISO-TP in can-isotp's threads hands
+complete requests to the loop between ticks; the answers are pure (diag/uds.py); a reset of
+the adaptation swaps in a control core built in a worker thread.
 
 The loop never blocks on I/O: reception is an ``add_reader``/Notifier callback
 that only updates the store, sends are non-blocking, and the state file is
@@ -50,7 +55,10 @@ from clutchd.bus.dbcmap import Plan
 from clutchd.bus.transport import LINK_UP, BusLink, Opener, Receiver, Transmitter
 from clutchd.clock import Clock
 from clutchd.config import Config
+from clutchd.core.controller import Controller
 from clutchd.core.learned import LearnedState
+from clutchd.diag.dtc import FaultMemory
+from clutchd.diag.shell import DiagShell
 from clutchd.pipeline import Pipeline
 from clutchd.core.types import CTRL_FALLBACK
 from clutchd.loopstats import LoopStats
@@ -67,7 +75,7 @@ FAULT_FLAG_DATA = 2    # CCU_2.FaultFlags bit 1 (input or timing)
 def check_config_files(cfg: Config) -> None:
     """Refuse (or warn about, ``supervision.config_writable_by_others``) a config or DBC
     file that others may write: whoever can write it decides what clutchd commands."""
-    paths = [Path(cfg.source)] if Path(cfg.source).is_file() else []
+    paths = [Path(source) for source in cfg.sources if Path(source).is_file()]
     try:
         paths += [Path(p) for p in config_mod.resolve_dbc_paths(cfg)]
     except config_mod.ConfigError:
@@ -97,21 +105,15 @@ def load_learned(cfg: Config, path: Path | None) -> tuple[LearnedState | None, s
     problem = persist.check_permissions(path)
     if problem is not None and cfg.state.writable_by_others == "refuse":
         raise PermissionError(f"refusing state file: {problem}")
-    persist.remove_stale_temps(path)
-    data, reason = persist.load_json(path)
+    data, reason = persist.load_json_kept(path)
     if data is None:
-        if reason is not None:
-            kept = persist.quarantine(path)
-            reason += f"; kept as {kept}" if kept else ""
         return None, reason or problem
     try:
         state, reason = LearnedState.from_dict(data, cfg.control)
     except Exception as exc:  # noqa: BLE001 - from_dict must not raise; if it does, the file is bad
         reason = f"corrupt learned state: {type(exc).__name__}: {exc}"
     if reason is not None:
-        kept = persist.quarantine(path)
-        reason = f"{path}: {reason}" + (f"; kept as {kept}" if kept else "")
-        return None, reason
+        return None, persist.reject(path, reason)
     return state, problem
 
 
@@ -171,9 +173,12 @@ class Service:
     def __init__(self, cfg: Config, plan: Plan, bus: can.BusABC, clock: Clock,
                  state_path: Path | None = None, learned: LearnedState | None = None,
                  notify: SdNotify | None = None, rx_mode: str | None = None,
-                 opener: Opener | None = None):
+                 opener: Opener | None = None, fault_memory: FaultMemory | None = None,
+                 fault_memory_path: Path | None = None, diag_bus: can.BusABC | None = None):
         """``opener`` opens a fresh bus when the link reopens; default: the way ``bus`` was
-        opened (``transport.open_bus``), else the receiver restarts on the same bus."""
+        opened (``transport.open_bus``), else the receiver restarts on the same bus.
+        ``fault_memory``: the restored fault memory (diag/store.py; None: empty), saved to
+        ``fault_memory_path``; ``diag_bus``: the UDS server's bus (None: no server)."""
         self.cfg = cfg
         self.clock = clock
         self.state_path = state_path
@@ -205,6 +210,9 @@ class Service:
         self._t_s = 0.0
         self._silent = False
         self._command_delivered = True      # the last tick's CCU_1 reached the bus (Pipeline.step)
+        self._ccu3_now = False              # send CCU_3 at the next tick (the adaptation was reset)
+        self.diag = (DiagShell(self, cfg.diag, fault_memory, fault_memory_path, diag_bus,
+                               started_nominal=learned is None) if cfg.diag.enabled else None)
 
     # the link's current bus and its receiving and sending ends
     @property
@@ -237,10 +245,13 @@ class Service:
             + self.stats.skipped, out.estimates_disagree)
         # 4. publish
         sent_all = self._command_delivered = self._send(self.pipeline.packer.pack_fast(out), silent)
-        if k % self.cfg.loop.ccu3_every == 0:
+        if k % self.cfg.loop.ccu3_every == 0 or self._ccu3_now:
+            self._ccu3_now = False
             sent_all &= self._send(self.pipeline.packer.pack_slow(out), silent)
         link.end_tick(t_s)
         self.last_outputs = out
+        if self.diag is not None:
+            self.diag.tick(t_s, out)
         for hook in self.tick_hooks:
             hook(t_s, self.inputs, out)
         if sent_all and not self.ready:
@@ -306,7 +317,60 @@ class Service:
                 f"implausible={self.controller.adaptation.implausible} "
                 f"disagree={self.controller.crosscheck.episodes} guard={self.controller.adaptation.guard.episodes} "
                 f"{kinds}"
-                f"late_ticks={self.counters.late_ticks} fault_flags={flags}")
+                f"late_ticks={self.counters.late_ticks} fault_flags={flags}"
+                + (f" {self.diag.status()}" if self.diag is not None else ""))
+
+    # -- diagnostics' actions (diag/shell.py, on the loop thread between ticks) -----------------
+    def new_controller(self, learned: LearnedState) -> Controller:
+        """A control core starting from ``learned``: about 25 ms of work (the discretisations),
+        so the diagnostics build it in a worker thread, not between two ticks."""
+        return Controller(self.cfg.control, self.dt_s, learned)
+
+    def keep_learned_file(self) -> Path | None:
+        """Keep the learned-values file aside (``NAME.reset-<time>``, diag/store.py) before a reset
+        of the adaptation: file I/O, for a worker thread. Raises OSError if it cannot be kept
+        (then the adaptation must not be reset). None: no file (or no state path)."""
+        from clutchd.diag.store import keep_learned_file
+
+        return keep_learned_file(self.state_path) if self.state_path is not None else None
+
+    def reset_adaptation(self, controller: Controller | None = None, old_file_kept: bool = False) -> None:
+        """Learned values back to nominal (UDS RoutineControl 0x0201): the next engagement starts
+        from the nominal map; CCU_3 goes out at the next tick; the nominal values are saved after
+        any save still running. The old file must be kept first (``keep_learned_file``, which the
+        diagnostics run in their worker thread: ``old_file_kept``); otherwise it is kept here, and
+        if that raises OSError nothing is reset. ``controller``: one already built from the
+        nominal values (``new_controller``)."""
+        if self.state_path is not None and not old_file_kept:
+            self.keep_learned_file()
+        nominal = LearnedState.nominal(self.cfg.control)
+        self.controller = self.pipeline.controller = controller or self.new_controller(nominal)
+        self._ccu3_now = True
+        log.warning("adaptation reset to nominal values (diagnostic request)")
+        if self.state_path is not None:
+            self._write_state_after(persist.save_atomic, self.state_path, nominal.to_dict())
+
+    def soft_reset(self, controller: Controller | None = None) -> None:
+        """UDS ECUReset softReset: the control core restarts from its learned values (every
+        estimate, filter and detector anew, as after a start); the output gate's rate limits
+        carry on, so the command does not jump. ``controller``: one already built from the
+        learned values (``new_controller``)."""
+        controller = controller or self.new_controller(self.controller.learned_state())
+        self.controller = self.pipeline.controller = controller
+        log.warning("soft reset (diagnostic request)")
+
+    def _write_state_after(self, fn, *args) -> None:
+        """Run ``fn(*args)`` in a thread once the state write in progress (if any) is done."""
+        previous = self._save_task
+        loop = asyncio.get_running_loop()
+
+        async def chained():
+            if previous is not None and not previous.done():
+                await asyncio.wait([previous])
+            await loop.run_in_executor(None, fn, *args)
+
+        self._save_task = asyncio.ensure_future(chained())
+        self._save_task.add_done_callback(self._saved)
 
     # -- persistence ------------------------------------------------------------------------
     def _save_in_background(self) -> None:
@@ -375,6 +439,8 @@ class Service:
         if now >= self._next_save_s:
             self._next_save_s = now + self.cfg.state.save_interval_s
             self._save_in_background()
+        if self.diag is not None:
+            self.diag.account(now)
         if self.notify.enabled:
             if now >= self._next_status_s:
                 self._next_status_s = now + self.cfg.loop.status_interval_s
@@ -404,6 +470,8 @@ class Service:
             except (RuntimeError, ValueError):
                 pass  # not the main thread (tests): the caller stops us with request_stop()
         self.link.start(loop)
+        if self.diag is not None:
+            self.diag.start(loop)
         self._next_status_s = self.clock.now()
         try:
             await self.main_loop()
@@ -412,11 +480,21 @@ class Service:
             for sig in installed:
                 loop.remove_signal_handler(sig)
             self.link.stop()
+            # the learned values first: nothing in the diagnostics' stop can keep them from disk
+            deadline = loop.time() + self.cfg.state.shutdown_timeout_s     # one budget for both waits
             if self._save_task is not None:
                 await asyncio.wait([self._save_task], timeout=self.cfg.state.shutdown_timeout_s)
+            failed = False
             try:
                 self.save_now()
             except OSError as exc:
                 log.error("final save of learned values to %s failed: %s", self.state_path, exc)
+                failed = True
+            if self.diag is not None:
+                try:
+                    await self.diag.stop(max(deadline - loop.time(), 0.0))
+                except Exception:  # noqa: BLE001 - stopping must go on; the learned values are saved
+                    log.exception("stopping the diagnostics failed")
+            if failed:
                 return 1
         return 0

@@ -64,6 +64,11 @@ class ClutchParams:
     kiss_min_bar: float = param(0.4, 0.0, 10.0, "bar", "lower bound of the touch point (spring preload)")
     temp_ref_degc: float = param(40.0, -40.0, 200.0, "degC")
     drag_nm_s_rad: float = param(0.005, 0.0, 1.0, "Nm s/rad", "open-pack viscous drag")
+    # wear (off by default, not in the papers): the friction material thins with the energy
+    # slipped through it, the piston travels further before it reaches the pack, so the
+    # touch-point pressure falls: p_kiss -= wear_bar_per_mj * E_slip, from wear_initial_bar
+    wear_bar_per_mj: float = param(0.0, 0.0, 1000.0, "bar/MJ", "touch-point fall per MJ of slip energy")
+    wear_initial_bar: float = param(0.0, 0.0, 10.0, "bar", "touch-point fall already worn at the start")
 
     def __post_init__(self) -> None:
         require_increasing("clutch.pack_dp_bar", self.pack_dp_bar)
@@ -99,7 +104,7 @@ class ClutchPack:
     """Thermal state of the pack and the capacity map it implies."""
 
     __slots__ = ("params", "thermal", "pack_temp_degc", "oil_temp_degc", "friction_gain",
-                 "kiss_bar", "curve", "drag_nm_s_rad")
+                 "kiss_bar", "curve", "drag_nm_s_rad", "wear_bar")
 
     def __init__(self, params: ClutchParams, thermal: ThermalParams) -> None:
         self.params = params
@@ -110,6 +115,7 @@ class ClutchPack:
         self.oil_temp_degc = thermal.oil_init_degc
         self.friction_gain = params.friction_gain_ref
         self.kiss_bar = params.kiss_ref_bar
+        self.wear_bar = params.wear_initial_bar
         self._update_map()
 
     def capacity_nm(self, p_actual_bar: float) -> float:
@@ -126,6 +132,8 @@ class ClutchPack:
         self.pack_temp_degc += (slip_energy_j - q_po * elapsed_s) / th.pack_heat_capacity_j_k
         # C_o d(theta_o) = G_po (theta_p - theta_o) dt - G_oa (theta_o - theta_amb) dt
         self.oil_temp_degc += (q_po - q_oa) * elapsed_s / th.oil_heat_capacity_j_k
+        # wear: d(p_wear) = k_wear E_slip  (bar per MJ)
+        self.wear_bar += self.params.wear_bar_per_mj * slip_energy_j * 1e-6
         self._update_map()
 
     def _update_map(self) -> None:
@@ -133,6 +141,7 @@ class ClutchPack:
         # g = g_ref (1 + k_mu (theta_p - theta_ref))
         self.friction_gain = max(
             p.friction_gain_ref * (1.0 + p.friction_gain_per_k * (self.pack_temp_degc - p.temp_ref_degc)), 0.0)
-        # p_kiss = p_kiss_ref + k_kiss (theta_o - theta_ref), not below the spring preload
-        self.kiss_bar = max(p.kiss_ref_bar + p.kiss_per_k_oil_bar * (self.oil_temp_degc - p.temp_ref_degc),
-                            p.kiss_min_bar)
+        # p_kiss = p_kiss_ref + k_kiss (theta_o - theta_ref) - p_wear, not below the spring preload
+        # (p_wear = 0 without wear: x - 0.0 is x, the shipped scenarios are unchanged to the bit)
+        self.kiss_bar = max(p.kiss_ref_bar + p.kiss_per_k_oil_bar * (self.oil_temp_degc - p.temp_ref_degc)
+                            - self.wear_bar, p.kiss_min_bar)
