@@ -11,28 +11,12 @@ import os
 import sys
 from pathlib import Path
 
-import pytest
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import fault_table as table  # noqa: E402
-from clutchd import config as config_mod  # noqa: E402
-from clutchd.bus.codec import load_database  # noqa: E402
+from embedded_config import cfg, db, plan  # noqa: E402, F401 - fixtures
 
 
-@pytest.fixture(scope="session")
-def cfg():
-    return config_mod.load()
-
-
-@pytest.fixture(scope="session")
-def plan(cfg):
-    return config_mod.compile(cfg)[0]
-
-
-@pytest.fixture(scope="session")
-def db(cfg):
-    return load_database(config_mod.resolve_dbc_paths(cfg))[0]
 
 
 def pytest_terminal_summary(terminalreporter):

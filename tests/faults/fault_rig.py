@@ -72,14 +72,15 @@ class Run:
 
 
 def run_service(cfg, plan, db, until_s: float, schedule=(), extra=None, script=None,
-                values=STEADY) -> Run:
-    """Service on a FaultyBus (faults per ``schedule``) vs the restbus, on a SimClock."""
+                values=STEADY, **service_kwargs) -> Run:
+    """Service on a FaultyBus (faults per ``schedule``) vs the restbus, on a SimClock;
+    ``service_kwargs`` go to ``Service`` (state file, learned values, fault memory)."""
     clock = SimClock()
     channel = f"faults-{next(_channels)}"
     injector = FaultInjector(clock.now, schedule)
     daemon_bus = FaultyBus(channel, injector=injector, preserve_timestamps=True)
     ecu_bus = LoopbackBus(channel)
-    service = Service(cfg, plan, daemon_bus, clock, rx_mode="poll")
+    service = Service(cfg, plan, daemon_bus, clock, rx_mode="poll", **service_kwargs)
     restbus = Restbus(db, ecu_bus, clock, values)
     restbus.extra = extra
     run = Run(service, restbus, injector)

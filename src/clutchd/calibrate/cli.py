@@ -122,14 +122,17 @@ def _temp_beside(path: Path) -> Path:
     return Path(name)
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """``text`` to ``path`` whole or not at all: a temporary file beside it, then renamed over it."""
+def write_atomic(path: Path, text: str, check=None) -> None:
+    """``text`` to ``path`` whole or not at all: a temporary file beside it, ``check(tmp)`` (if
+    given; it raises to refuse), then renamed over it."""
     tmp = _temp_beside(path)
     try:
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
+        if check is not None:
+            check(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -139,19 +142,12 @@ def write_atomic(path: Path, text: str) -> None:
 def write_overlay(path: Path, text: str, base_sources: list[str | Path]) -> None:
     """The overlay ``text`` to ``path`` only if ``base_sources`` plus it loads (else ConfigError,
     naming ``path``, and ``path`` untouched): written beside it, checked, then renamed over it."""
-    tmp = _temp_beside(path)
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
+    def loads(tmp: Path) -> None:
         try:
             config_mod.load([*base_sources, tmp])
         except ConfigError as exc:
             if exc.source != str(tmp):
                 raise
             raise ConfigError(str(path), exc.line, exc.key, exc.message) from None
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+
+    write_atomic(path, text, loads)
