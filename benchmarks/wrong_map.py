@@ -15,7 +15,8 @@ Figures: tracking RMS (the true clutch torque against the request during the hol
 metrics.tracking_rms_nm) over engagements 30-32, the worst ratio of clutchd's to the nominal map's over every window of
 three consecutive engagements, and l c - 1 once engagement 20 has closed.
 
-Run: python benchmarks/wrong_map.py [--seeds N] [--jobs J]
+Run: python benchmarks/wrong_map.py [--seeds N] [--jobs J] [--noise white|angle]
+(``--noise angle``: the same vehicles with angle-sensor speed noise instead of the scenario's white.)
 Goals (issue 20): clutchd: tracking 30-32 <= 1.0 Nm, no window worse than nominal (ratio <= 1),
 |l c - 1| <= 3 % after 20 engagements, on every vehicle and c; cross-check alone (c = 0.7, 1.5):
 no window worse than 1.1 x nominal. Exits 1 on a miss.
@@ -37,7 +38,10 @@ CROSSCHECK_RATIO_GOAL = 1.1
 LAST = range(30, 33)
 
 
-def run(seed: int, c: float, case: str) -> dict:
+ANGLE = {f"sensors.{s}_speed_noise": "angle" for s in ("eng", "mot", "trans_in", "wheel")}
+
+
+def run(seed: int, c: float, case: str, noise: str = "white") -> dict:
     from dataclasses import replace
 
     from clutchd import config as config_mod
@@ -46,7 +50,7 @@ def run(seed: int, c: float, case: str) -> dict:
     from clutchd.sim.scenario import load_scenario, scenario_with
 
     sc = scenario_with(load_scenario("idle-slip-hard"), duration_s=DURATION_S, seed=seed,
-                       **{"engine_ecu.torque_factor": c})
+                       **{"engine_ecu.torque_factor": c}, **(ANGLE if noise == "angle" else {}))
     cfg = config_mod.Config()
     ctl = cfg.control
     if case == "nominal":
@@ -69,16 +73,17 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--noise", choices=("white", "angle"), default="white", help="speed noise of every speed")
     args = ap.parse_args()
     seeds = range(1, args.seeds + 1)
     runs = ([(s, 1.0, "nominal") for s in seeds] + [(s, c, "clutchd") for s in seeds for c in CS]
             + [(s, c, "cross-check") for s in seeds for c in CROSSCHECK_CS])
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        figs = list(pool.map(run, *zip(*runs)))
+        figs = list(pool.map(run, *zip(*runs), [args.noise] * len(runs)))
     nominal = {f["seed"]: f for f in figs if f["case"] == "nominal"}
-    print(f"idle-slip-hard, {DURATION_S:.0f} s, {args.seeds} drawn vehicles; tracking RMS (Nm) over engagements "
-          f"{LAST[0]}-{LAST[-1]}, worst ratio to the nominal map over every window of three, l c after "
-          f"engagement {L_AFTER}")
+    print(f"idle-slip-hard, {DURATION_S:.0f} s, {args.noise} speed noise, {args.seeds} drawn vehicles; tracking "
+          f"RMS (Nm) over engagements {LAST[0]}-{LAST[-1]}, worst ratio to the nominal map over every window of "
+          f"three, l c after engagement {L_AFTER}")
     print(f"{'case':<12} {'c':>4} {'seed':>4} {'30-32':>6} {'nominal':>7} {'ratio':>6} {'l c':>7} {'disagree':>8} "
           f"{'guard':>5}")
     missed = []
